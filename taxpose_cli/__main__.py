@@ -1,0 +1,3 @@
+from taxpose_cli.cli import main
+
+main()

@@ -1,0 +1,488 @@
+"""HDF5 datasets of demonstrations: one file per dataset.
+
+Schema (version 1)
+------------------
+File attributes:
+
+- ``schema_version`` (int): 1.
+- ``task`` (str): the task name, e.g. ``"ndf.mug_place"``; never empty.
+- ``phase`` (str): free text, e.g. ``"place"``, ``"grasp"``, ``"train"``, ``"test"``.
+- ``generator`` (str): JSON object of the generator's settings.
+- ``seed`` (int): the dataset seed (-1 unknown).
+- ``taxpose_version`` (str): the taxpose version that wrote the file.
+- ``goal_names`` (str): JSON list of distinct strings; ``[]`` when not goal-conditioned.
+- ``created`` (str): ISO-8601 UTC time of creation, e.g. ``"2024-05-01T12:00:00+00:00"``.
+
+Group ``/demos``: one subgroup per demo, named by its zero-padded index ``000000``,
+``000001``, ... with no gaps. Datasets in a demo:
+
+- ``action_points`` (K_a, 3) float32 and ``anchor_points`` (K_b, 3) float32: any number
+  of points each (at least one), all finite.
+- optional ``action_labels`` (K_a,) / ``anchor_labels`` (K_b,) int32: per-point labels.
+- optional ``action_colors`` (K_a, 3) / ``anchor_colors`` (K_b, 3) uint8: per-point RGB.
+- optional ``transform`` (4, 4) float64: the ground-truth cross-pose T_AB that moves the
+  action cloud to its goal relative to the anchor, in the anchor's (world) frame,
+  column-vector convention p' = R p + t; rigid (R^T R = I, det R = +1, last row 0 0 0 1).
+  Identity for demos stored in their task pose; absent means identity.
+
+Demo attributes: ``action_id``, ``anchor_id`` (str, object-instance identities; may be
+empty), ``action_scale``, ``anchor_scale`` (float, > 0), ``goal`` (int index into
+``goal_names``, -1 when none), ``seed`` (int, the per-demo seed so it can be remade
+alone; -1 unknown).
+
+Point, label and color arrays are stored chunked with gzip (level 4) and shuffle.
+Readers ignore extra datasets and attributes. :class:`DatasetWriter` writes into
+``<path>.partial`` and renames it onto ``<path>`` when closed.
+"""
+
+from __future__ import annotations
+
+import json
+import numbers
+import os
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import h5py
+import numpy as np
+
+from taxpose_cli import __version__
+from taxpose_cli.errors import TaxposeError, atomic_write
+
+SCHEMA_VERSION = 1
+DEMO_ATTRS = ("action_id", "anchor_id", "action_scale", "anchor_scale", "goal", "seed")
+PER_POINT = ("action_labels", "anchor_labels", "action_colors", "anchor_colors")
+_DTYPES = {"points": np.float32, "labels": np.int32, "colors": np.uint8, "transform": np.float64}
+_COMPRESS = dict(compression="gzip", compression_opts=4, shuffle=True, chunks=True)
+_INCOMPLETE = ".incomplete"  # a demo being written; dropped when a partial file is resumed
+
+
+@dataclass
+class Demo:
+    """One demonstration: an action and an anchor point cloud (see the module schema)."""
+
+    action_points: np.ndarray
+    anchor_points: np.ndarray
+    action_id: str = ""
+    anchor_id: str = ""
+    action_scale: float = 1.0
+    anchor_scale: float = 1.0
+    goal: int = -1
+    seed: int = -1
+    transform: np.ndarray | None = None
+    action_labels: np.ndarray | None = None
+    anchor_labels: np.ndarray | None = None
+    action_colors: np.ndarray | None = None
+    anchor_colors: np.ndarray | None = None
+
+
+@dataclass
+class DatasetInfo:
+    """The file-level attributes of a dataset, decoded."""
+
+    task: str
+    phase: str
+    seed: int
+    generator: dict
+    goal_names: list
+    schema_version: int
+    taxpose_version: str
+    created: str
+    n_demos: int
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    """Where :class:`DatasetWriter` writes before publishing: ``<path>.partial``."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+class Invalid(Exception):
+    """A schema violation; the message names exactly what is wrong (no file name)."""
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_array(name: str, arr: Any, dtype: Any, shape: tuple) -> None:
+    if not isinstance(arr, np.ndarray):
+        raise Invalid(f"{name} is not an array (got {type(arr).__name__})")
+    if arr.ndim != len(shape) or any(w not in ("K", a) for w, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join(map(str, shape)) + ("," if len(shape) == 1 else "") + ")"
+        raise Invalid(f"{name} has shape {arr.shape}, expected {want}")
+    if arr.dtype != dtype:
+        raise Invalid(f"{name} has dtype {arr.dtype}, expected {np.dtype(dtype)}")
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise Invalid(f"{name} contains NaN or infinite values")
+
+
+def _check_rigid(t: np.ndarray) -> None:
+    r = t[:3, :3]
+    if not (np.allclose(t[3], [0, 0, 0, 1], rtol=0, atol=1e-8)
+            and np.allclose(r.T @ r, np.eye(3), rtol=0, atol=1e-4)
+            and abs(np.linalg.det(r) - 1.0) < 1e-4):
+        raise Invalid("transform is not a rigid transform (need R^T R = I, det R = +1, last row 0 0 0 1)")
+
+
+def check_demo(demo: Demo, n_goals: int) -> Demo:
+    """Raise :class:`Invalid` unless ``demo`` follows the schema; return it with plain scalars."""
+    for side in ("action", "anchor"):
+        pts = getattr(demo, f"{side}_points")
+        _check_array(f"{side}_points", pts, np.float32, ("K", 3))
+        if len(pts) == 0:
+            raise Invalid(f"{side}_points has no points")
+        for kind, shape in (("labels", (len(pts),)), ("colors", (len(pts), 3))):
+            arr = getattr(demo, f"{side}_{kind}")
+            if arr is not None:
+                _check_array(f"{side}_{kind}", arr, _DTYPES[kind], shape)
+    if demo.transform is not None:
+        _check_array("transform", demo.transform, np.float64, (4, 4))
+        _check_rigid(demo.transform)
+    for key in ("action_id", "anchor_id"):
+        if not isinstance(getattr(demo, key), str):
+            raise Invalid(f"{key} must be a string, got {getattr(demo, key)!r}")
+    for key in ("action_scale", "anchor_scale"):
+        v = getattr(demo, key)
+        if not (_is_real(v) and np.isfinite(v) and v > 0):
+            raise Invalid(f"{key} must be a positive finite number, got {v!r}")
+    for key in ("goal", "seed"):
+        if not _is_int(getattr(demo, key)) or getattr(demo, key) < -1:
+            raise Invalid(f"{key} must be an integer >= -1, got {getattr(demo, key)!r}")
+    if demo.goal >= n_goals:
+        raise Invalid(f"goal {demo.goal} out of range for {n_goals} goal_names")
+    return replace(demo, action_scale=float(demo.action_scale), anchor_scale=float(demo.anchor_scale),
+                   goal=int(demo.goal), seed=int(demo.seed))
+
+
+def _cast(name: str, x: Any, dtype: Any) -> np.ndarray | None:
+    if x is None:
+        return None
+    a, dt = np.asarray(x), np.dtype(dtype)
+    if a.dtype.kind not in ("fiu" if dt.kind == "f" else "iu"):
+        raise Invalid(f"{name} has dtype {a.dtype}, expected {dt}")
+    if dt.kind in "iu" and a.size and (a.min() < np.iinfo(dt).min or a.max() > np.iinfo(dt).max):
+        raise Invalid(f"{name} has values outside the {dt} range")
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.ascontiguousarray(a, dtype=dt)  # overflow to inf is caught by check_demo
+
+
+def coerce_demo(demo: Demo) -> Demo:
+    """``demo`` with its arrays cast to the schema's dtypes (lossless kinds only)."""
+    cast = {k: _cast(k, getattr(demo, k), _DTYPES[k.split("_")[-1]])
+            for k in ("action_points", "anchor_points", *PER_POINT, "transform")}
+    return replace(demo, **cast)
+
+
+def _check_goal_names(names: Any) -> list:
+    if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
+        raise Invalid(f"goal_names must be a list of strings, got {names!r}")
+    if len(set(names)) != len(names):
+        raise Invalid(f"goal_names has duplicates: {list(names)!r}")
+    return list(names)
+
+
+def settings(where: Path, task: Any, phase: Any, generator: Any, seed: Any, goal_names: Any) -> dict:
+    """The dataset-level settings, validated and JSON-normalized (TaxposeError if invalid)."""
+    try:
+        if not isinstance(task, str) or not task:
+            raise Invalid(f"task must be a non-empty string, got {task!r}")
+        if not isinstance(phase, str):
+            raise Invalid(f"phase must be a string, got {phase!r}")
+        if not _is_int(seed) or seed < -1:
+            raise Invalid(f"seed must be an integer >= -1, got {seed!r}")
+        if not isinstance(generator, (dict, type(None))):
+            raise Invalid(f"generator must be a dict, got {type(generator).__name__}")
+        try:
+            gen = json.loads(json.dumps(generator or {}, allow_nan=False))
+        except (TypeError, ValueError) as err:
+            raise Invalid(f"generator settings are not JSON-serializable ({err})") from None
+        names = _check_goal_names(goal_names)
+    except Invalid as err:
+        raise TaxposeError(where, str(err)) from None
+    return {"task": task, "phase": phase, "generator": gen, "seed": int(seed), "goal_names": names}
+
+
+def _attr(attrs: Any, key: str, want: type) -> Any:
+    if key not in attrs:
+        raise Invalid(f"missing attribute '{key}'")
+    v = attrs[key]
+    v = v.decode() if isinstance(v, bytes) else v
+    if not (_is_int(v) if want is int else isinstance(v, want)):
+        raise Invalid(f"attribute '{key}' must be {want.__name__}, got {v!r}")
+    return int(v) if want is int else v
+
+
+def _json_attr(attrs: Any, key: str, want: type) -> Any:
+    try:
+        v = json.loads(_attr(attrs, key, str))
+    except json.JSONDecodeError as err:
+        raise Invalid(f"attribute '{key}' is not valid JSON ({err})") from None
+    if not isinstance(v, want):
+        raise Invalid(f"attribute '{key}' must be a JSON {'object' if want is dict else 'list'}, got {v!r}")
+    return v
+
+
+def parse_file_attrs(attrs: Any) -> dict:
+    """The file attributes decoded (all :class:`DatasetInfo` fields but ``n_demos``)."""
+    version = _attr(attrs, "schema_version", int)
+    if version > SCHEMA_VERSION:
+        raise Invalid(f"schema_version {version} is newer than this taxpose understands ({SCHEMA_VERSION})")
+    if version < 1:
+        raise Invalid(f"schema_version {version} is not valid (must be >= 1)")
+    out = {k: _attr(attrs, k, str) for k in ("task", "phase", "taxpose_version", "created")}
+    if not out["task"]:
+        raise Invalid("attribute 'task' is empty")
+    out.update(schema_version=version, seed=_attr(attrs, "seed", int),
+               generator=_json_attr(attrs, "generator", dict),
+               goal_names=_check_goal_names(_json_attr(attrs, "goal_names", list)))
+    return out
+
+
+def _init_file(f: h5py.File, s: dict) -> None:
+    f.attrs["schema_version"] = SCHEMA_VERSION
+    f.attrs["task"] = s["task"]
+    f.attrs["phase"] = s["phase"]
+    f.attrs["generator"] = json.dumps(s["generator"], sort_keys=True)
+    f.attrs["seed"] = s["seed"]
+    f.attrs["taxpose_version"] = __version__
+    f.attrs["goal_names"] = json.dumps(s["goal_names"])
+    f.attrs["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    f.create_group("demos")
+
+
+def _prepare(demo: Any, n_goals: int, where: Path, index: int) -> Demo:
+    """The demo cast to the schema's dtypes and validated, or TaxposeError naming it."""
+    try:
+        if not isinstance(demo, Demo):
+            raise Invalid(f"expected a Demo, got {type(demo).__name__}")
+        return check_demo(coerce_demo(demo), n_goals)
+    except Invalid as err:
+        raise TaxposeError(where, f"demo {index:06d}: {err}") from None
+
+
+def _write_demo(parent: h5py.Group, name: str, demo: Demo) -> None:
+    g = parent.create_group(name)
+    for key in ("action_points", "anchor_points", *PER_POINT):
+        arr = getattr(demo, key)
+        if arr is not None:
+            g.create_dataset(key, data=arr, **_COMPRESS)
+    if demo.transform is not None:
+        g.create_dataset("transform", data=demo.transform)
+    for key in DEMO_ATTRS:
+        g.attrs[key] = getattr(demo, key)
+
+
+def write_dataset(
+    path: str | os.PathLike,
+    demos: Iterable[Demo],
+    *,
+    task: str,
+    phase: str = "",
+    generator: dict | None = None,
+    seed: int = -1,
+    goal_names: Sequence[str] = (),
+) -> Path:
+    """Write ``demos`` to ``path`` atomically; nothing is left behind if a demo is invalid."""
+    path = Path(path)
+    s = settings(path, task, phase, generator, seed, goal_names)
+    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
+        _init_file(f, s)
+        n = 0
+        for n, demo in enumerate(demos, 1):
+            _write_demo(f["demos"], f"{n - 1:06d}", _prepare(demo, len(s["goal_names"]), path, n - 1))
+        if n == 0:
+            raise TaxposeError(path, "no demos")
+    return path
+
+
+class DatasetWriter:
+    """Appends demos one by one to ``<path>.partial``; :meth:`close` publishes ``<path>``.
+
+    Each demo is flushed to disk as it is appended. With ``resume=True`` an existing
+    partial file is reopened (its attributes must match) and its finished demos kept;
+    without it an existing partial file is started over. Used as a context manager, an
+    exception closes the partial file but keeps it so that the run can be resumed.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, task: str, phase: str = "",
+                 generator: dict | None = None, seed: int = -1,
+                 goal_names: Sequence[str] = (), resume: bool = False):
+        self.path = Path(path)
+        self.partial = partial_path(self.path)
+        self._settings = settings(self.path, task, phase, generator, seed, goal_names)
+        if resume and self.partial.exists():
+            self._file, self._n = self._reopen()
+        else:
+            self.partial.parent.mkdir(parents=True, exist_ok=True)
+            self._file, self._n = h5py.File(self.partial, "w"), 0
+            _init_file(self._file, self._settings)
+            self._file.flush()
+
+    def _reopen(self) -> tuple[h5py.File, int]:
+        try:
+            f = h5py.File(self.partial, "a")
+        except OSError as err:
+            raise TaxposeError(self.partial, f"cannot resume: the partial file is damaged ({err}); "
+                               "delete it to start over") from None
+        try:
+            stored = parse_file_attrs(f.attrs)
+            for key in ("task", "phase", "generator", "seed", "goal_names"):
+                if stored[key] != self._settings[key]:
+                    raise Invalid(f"{key} is {stored[key]!r} in the partial file but "
+                                  f"{self._settings[key]!r} was asked for")
+            demos = f.require_group("demos")
+            if _INCOMPLETE in demos:
+                del demos[_INCOMPLETE]
+            return f, len(_read_demos(demos, len(stored["goal_names"]), allow_empty=True))
+        except Invalid as err:
+            f.close()
+            raise TaxposeError(self.partial, f"cannot resume: {err}") from None
+        except BaseException:
+            f.close()
+            raise
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, demo: Demo) -> None:
+        """Validate ``demo`` and add it as the next demo; it is on disk when this returns."""
+        if self._file is None:
+            raise TaxposeError(self.partial, "the dataset writer is closed")
+        clean = _prepare(demo, len(self._settings["goal_names"]), self.path, self._n)
+        demos = self._file["demos"]
+        _write_demo(demos, _INCOMPLETE, clean)
+        demos.move(_INCOMPLETE, f"{self._n:06d}")
+        self._file.flush()
+        self._n += 1
+
+    def abort(self) -> None:
+        """Close the partial file without publishing it (it can be resumed later)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def close(self) -> Path:
+        """Close the partial file and rename it onto the final path; returns that path."""
+        if self._file is None:
+            return self.path
+        self.abort()
+        if self._n == 0:
+            raise TaxposeError(self.partial, "no demos were written, so there is no dataset to publish")
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+
+def _read_demo(g: Any, name: str, n_goals: int) -> Demo:
+    if not isinstance(g, h5py.Group):
+        raise Invalid(f"demo {name}: is not a group")
+    fields: dict[str, Any] = {}
+    for key in ("action_points", "anchor_points", *PER_POINT, "transform"):
+        if key in g:
+            if not isinstance(g[key], h5py.Dataset):
+                raise Invalid(f"demo {name}: {key} is not a dataset")
+            fields[key] = g[key][()]
+        elif key.endswith("_points"):
+            raise Invalid(f"demo {name}: missing dataset '{key}'")
+    for key in DEMO_ATTRS:
+        if key not in g.attrs:
+            raise Invalid(f"demo {name}: missing attribute '{key}'")
+        value = g.attrs[key]
+        fields[key] = value.decode() if isinstance(value, bytes) else value
+    try:
+        return check_demo(Demo(**fields), n_goals)
+    except Invalid as err:
+        raise Invalid(f"demo {name}: {err}") from None
+
+
+def _read_demos(group: Any, n_goals: int, allow_empty: bool = False) -> list[Demo]:
+    if not isinstance(group, h5py.Group):
+        raise Invalid("missing group '/demos'")
+    names = sorted(group.keys())
+    if not names and not allow_empty:
+        raise Invalid("no demos")
+    demos = []
+    for i, name in enumerate(names):
+        if name != f"{i:06d}":
+            raise Invalid(f"demos must be named 000000, 000001, ... in order: expected {i:06d}, found {name!r}")
+        demos.append(_read_demo(group[name], name, n_goals))
+    return demos
+
+
+def _load(path: Path) -> tuple[DatasetInfo, list[Demo]]:
+    if not path.exists():
+        raise TaxposeError(path, "no such file")
+    if path.is_dir():
+        raise TaxposeError(path, "is a directory, not an HDF5 file")
+    if not h5py.is_hdf5(path):
+        raise TaxposeError(path, "not an HDF5 file")
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = parse_file_attrs(f.attrs)
+            demos = _read_demos(f.get("demos"), len(attrs["goal_names"]))
+    except Invalid as err:
+        raise TaxposeError(path, str(err)) from None
+    except OSError as err:
+        raise TaxposeError(path, f"cannot read the HDF5 file ({err})") from None
+    return DatasetInfo(**attrs, n_demos=len(demos)), demos
+
+
+class Dataset:
+    """A dataset file, validated and loaded into memory when opened."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.info, self._demos = _load(self.path)
+
+    def __len__(self) -> int:
+        return len(self._demos)
+
+    def __getitem__(self, i: int) -> Demo:
+        return replace(self._demos[i])
+
+    def __iter__(self) -> Iterator[Demo]:
+        return (replace(d) for d in self._demos)
+
+    @property
+    def num_goals(self) -> int:
+        """How many goals the dataset is conditioned on (0 when not goal-conditioned)."""
+        return len(self.info.goal_names)
+
+
+def _stats(counts: list[int]) -> dict:
+    return {"min": int(min(counts)), "mean": float(np.mean(counts)), "max": int(max(counts))}
+
+
+def summarize(path: str | os.PathLike) -> dict:
+    """A JSON-ready summary: file info, point-count stats, distinct ids, goal histogram."""
+    ds = Dataset(path)
+    demos = list(ds._demos)
+    goals = [d.goal for d in demos]
+    return {
+        "path": str(ds.path),
+        "file_size": ds.path.stat().st_size,
+        **asdict(ds.info),
+        "action_points": _stats([len(d.action_points) for d in demos]),
+        "anchor_points": _stats([len(d.anchor_points) for d in demos]),
+        "unique_action_ids": len({d.action_id for d in demos}),
+        "unique_anchor_ids": len({d.anchor_id for d in demos}),
+        "goal_histogram": {name: goals.count(i) for i, name in enumerate(ds.info.goal_names)},
+        "demos_without_goal": goals.count(-1),
+        "demos_with_transform": sum(d.transform is not None for d in demos),
+    }

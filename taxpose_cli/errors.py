@@ -1,0 +1,52 @@
+"""The one error type the CLI turns into a one-line message and exit code 2."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+class TaxposeError(Exception):
+    """A user-facing error: names the file (or setting) at fault and the problem.
+
+    The CLI prints ``str(err)`` on one line and exits with ``err.exit_code``
+    (2 unless a command defines its own outcome codes); the traceback only with ``--debug``.
+    """
+
+    exit_code = 2
+
+    def __init__(self, where: str | os.PathLike | None, problem: str):
+        self.where = None if where is None else str(where)
+        self.problem = problem
+        super().__init__(f"{self.where}: {problem}" if self.where else problem)
+
+
+def atomic_path(final: str | os.PathLike) -> Path:
+    """A temporary path beside ``final``: write there, then ``os.replace`` it onto ``final``."""
+    final = Path(final)
+    return final.with_name(f".{final.name}.tmp{os.getpid()}")
+
+
+class atomic_write:
+    """Context manager yielding a temporary path that is renamed onto ``final`` on success.
+
+    On an exception the temporary file is removed, so no half-written output is ever left.
+    """
+
+    def __init__(self, final: str | os.PathLike):
+        self.final = Path(final)
+        self.tmp = atomic_path(self.final)
+
+    def __enter__(self) -> Path:
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            os.replace(self.tmp, self.final)
+        else:
+            try:
+                self.tmp.unlink()
+            except FileNotFoundError:
+                pass
+        return False

@@ -1,0 +1,1 @@
+"""The TAX-Pose network: DGCNN embeddings, cross-object Transformer, heads, weighted SVD."""

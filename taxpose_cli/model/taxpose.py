@@ -1,0 +1,171 @@
+"""The TAX-Pose network: (P_A, P_B) -> cross-pose T_AB, with its correspondences and weights.
+
+Data flow for one pair (shapes per batch element; A = action, N points; B = anchor, M points)::
+
+    P_A (N,3) ─ centre ─ DGCNN_A ─ φ_A ─┐                      ┌─ g_R,A ─ δ_A ─┐
+                                        ├─ g_T,A ─ ψ_A, W_AB ──┤               ├─ Ṽ_A = W_AB P_B + δ_A
+    P_B (M,3) ─ centre ─ DGCNN_B ─ φ_B ─┤                      └─ α-head ─ α_A │
+                                        └─ g_T,B ─ ψ_B, W_BA ── (same) ────────┴─ Ṽ_B = W_BA P_A + δ_B
+    T_AB = weighted_svd(P_A → Ṽ_A, α_A ; Ṽ_B → P_B, α_B)              (App. D, Eq. 13–15)
+
+Clouds are mean-centred only as the DGCNN's input (App. B); soft correspondences, residuals and
+the SVD use the original coordinates, which makes the whole model translation-equivariant.
+Action and anchor have their own weights throughout. Run the features under
+``precision_context`` for bf16; the geometric part always runs in float32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from taxpose_cli.model.dgcnn import DGCNN
+from taxpose_cli.model.heads import ResidualHead, WeightHead, normalise_weights
+from taxpose_cli.model.transformer import CrossObjectTransformer, MLPCross
+from taxpose_cli.svd import weighted_svd
+
+CROSS_MODES = ("transformer", "mlp")
+CORRESPONDENCE_MODES = ("attention", "dot")
+WEIGHT_MODES = ("l1_sigmoid", "softmax", "uniform")
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of a TAX-Pose model (defaults: the paper's NDF configuration)."""
+
+    emb_dims: int = 512  # embedding width φ, ψ (App. F.1.1 item 6 ablates 16)
+    k: int = 20  # DGCNN neighbours, self included
+    heads: int = 4  # attention heads of g_T
+    ff_dims: int = 1024  # g_T feed-forward width
+    cross: str = "transformer"  # "transformer" or "mlp" (the 3-layer MLP ablation, item 5)
+    correspondence: str = "attention"  # "attention" (Eq. 11) or "dot" (embedding dot-product, Eq. 12)
+    residuals: bool = True  # correspondence residuals g_R (Eq. 10); False = item 2's ablation
+    weights: str = "l1_sigmoid"  # α normalisation: "l1_sigmoid", "softmax", or "uniform" (item 3)
+    weight_temperature: float = 0.1  # τ of the "softmax" normalisation
+    translation_only: bool = False  # fix R = I in the SVD (Eq. 14a's special case)
+    num_goals: int = 0  # > 0: goal-conditioned (TAX-Pose GC, App. E.3) with this many goals
+    goal_dims: int = 64  # width of the projected goal code
+
+    def __post_init__(self):
+        for name, value, allowed in (("cross", self.cross, CROSS_MODES),
+                                     ("correspondence", self.correspondence, CORRESPONDENCE_MODES),
+                                     ("weights", self.weights, WEIGHT_MODES)):
+            if value not in allowed:
+                raise ValueError(f"model.{name} = {value!r}; expected one of {', '.join(allowed)}")
+        for name in ("emb_dims", "k", "heads", "ff_dims", "goal_dims"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"model.{name} = {getattr(self, name)}; expected a positive integer")
+        if self.cross == "transformer" and self.emb_dims % self.heads:
+            raise ValueError(f"model.emb_dims = {self.emb_dims} is not divisible by model.heads = {self.heads}")
+        if self.cross == "mlp" and self.correspondence == "attention":
+            self.correspondence = "dot"  # an MLP has no cross-attention to take weights from
+        if self.num_goals < 0:
+            raise ValueError(f"model.num_goals = {self.num_goals}; expected ≥ 0")
+        if self.weight_temperature <= 0:
+            raise ValueError(f"model.weight_temperature = {self.weight_temperature}; expected > 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Prediction(NamedTuple):
+    T_ab: torch.Tensor  # (B, 4, 4) cross-pose: moves A's points to their goal relative to B
+    V_a: torch.Tensor  # (B, N, 3) corrected virtual correspondences of A's points (Eq. 10)
+    V_b: torch.Tensor  # (B, M, 3) corrected virtual correspondences of B's points
+    w_a: torch.Tensor  # (B, N) importance weights α_A, summing to 1
+    w_b: torch.Tensor  # (B, M) importance weights α_B
+    attn_ab: torch.Tensor  # (B, N, M) soft-correspondence weights W_AB (rows sum to 1)
+    attn_ba: torch.Tensor  # (B, M, N)
+
+
+def precision_context(device: torch.device | str, precision: str):
+    """Autocast for the network's features: "bf16" (AMX on CPUs, tensor cores on GPUs) or "fp32"."""
+    device_type = torch.device(device).type
+    if precision == "bf16":
+        return torch.autocast(device_type=device_type, dtype=torch.bfloat16)
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    raise ValueError(f"precision {precision!r}; expected fp32 or bf16")
+
+
+def soft_correspondence(weights: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Virtual points v_i = Σ_j w_ij y_j (Eq. 5 with Eq. 11/12 weights): (B, N, M) × (B, M, 3) -> (B, N, 3).
+
+    Computed as ``c + Σ_j w_ij (y_j − c)`` with c the target's mean, equal to Eq. 5 when rows sum to
+    1 and exactly translation-equivariant even when low-precision weights sum to 1 only roughly.
+    """
+    target = target.float()
+    c = target.mean(dim=1, keepdim=True)  # (B, 1, 3)
+    return c + weights.float() @ (target - c)
+
+
+def dot_product_weights(psi_a: torch.Tensor, psi_b: torch.Tensor) -> torch.Tensor:
+    """Embedding dot-product weights (Eq. 12, as DCP computes it, scaled by 1/√d): (B, N, M)."""
+    scores = psi_a.float() @ psi_b.float().transpose(1, 2) / math.sqrt(psi_a.shape[-1])
+    return scores.softmax(dim=-1)
+
+
+class ObjectBranch(nn.Module):
+    """Everything one object owns: its DGCNN, its g_T (or MLP), its residual and weight heads."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.embed = DGCNN(cfg.emb_dims, cfg.k, cfg.num_goals, cfg.goal_dims)
+        if cfg.cross == "transformer":
+            self.cross = CrossObjectTransformer(cfg.emb_dims, cfg.heads, cfg.ff_dims)
+        else:
+            self.cross = MLPCross(cfg.emb_dims)
+        self.residual = ResidualHead(cfg.emb_dims) if cfg.residuals else None
+        self.weight = WeightHead(cfg.emb_dims) if cfg.weights != "uniform" else None
+
+
+class TAXPose(nn.Module):
+    def __init__(self, cfg: ModelConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or ModelConfig()
+        self.action = ObjectBranch(self.cfg)
+        self.anchor = ObjectBranch(self.cfg)
+
+    def _goal_code(self, goal: torch.Tensor | None, batch: int, device) -> torch.Tensor | None:
+        if self.cfg.num_goals == 0:
+            return None
+        if goal is None:
+            raise ValueError("this model is goal-conditioned: pass a goal index per pair")
+        goal = torch.as_tensor(goal, device=device).long().reshape(-1).expand(batch)
+        if (goal < 0).any() or (goal >= self.cfg.num_goals).any():
+            raise ValueError(f"goal index out of range for {self.cfg.num_goals} goals")
+        return torch.nn.functional.one_hot(goal, self.cfg.num_goals).float()  # (B, G)
+
+    def embed(self, P_a: torch.Tensor, P_b: torch.Tensor, goal: torch.Tensor | None = None):
+        """Translation-invariant embeddings φ_A (B, N, C), φ_B (B, M, C) of the centred clouds."""
+        code = self._goal_code(goal, P_a.shape[0], P_a.device)
+        phi_a = self.action.embed(P_a - P_a.mean(dim=1, keepdim=True), code)
+        phi_b = self.anchor.embed(P_b - P_b.mean(dim=1, keepdim=True), code)
+        return phi_a, phi_b
+
+    def forward(self, P_a: torch.Tensor, P_b: torch.Tensor, goal: torch.Tensor | None = None) -> Prediction:
+        """P_a (B, N, 3) action points, P_b (B, M, 3) anchor points, goal (B,) indices if GC."""
+        phi_a, phi_b = self.embed(P_a, P_b, goal)
+        t_a, attn_ab = self.action.cross(phi_a, phi_b)  # (B, N, C), (B, N, M) | None
+        t_b, attn_ba = self.anchor.cross(phi_b, phi_a)
+        psi_a, psi_b = phi_a + t_a, phi_b + t_b
+        if self.cfg.correspondence == "dot" or attn_ab is None:
+            attn_ab, attn_ba = dot_product_weights(psi_a, psi_b), dot_product_weights(psi_b, psi_a)
+        delta_a = self.action.residual(psi_a) if self.cfg.residuals else None  # (B, N, 3), Eq. 10
+        delta_b = self.anchor.residual(psi_b) if self.cfg.residuals else None
+        logit_a = self.action.weight(psi_a) if self.action.weight is not None else psi_a[..., 0]  # (B, N)
+        logit_b = self.anchor.weight(psi_b) if self.anchor.weight is not None else psi_b[..., 0]
+        with torch.autocast(device_type=P_a.device.type, enabled=False):
+            V_a = soft_correspondence(attn_ab, P_b)  # (B, N, 3), equivariant to P_b's translation
+            V_b = soft_correspondence(attn_ba, P_a)  # (B, M, 3)
+            if delta_a is not None:  # residuals are translation-invariant
+                V_a, V_b = V_a + delta_a.float(), V_b + delta_b.float()
+            w_a = normalise_weights(logit_a, self.cfg.weights, self.cfg.weight_temperature)
+            w_b = normalise_weights(logit_b, self.cfg.weights, self.cfg.weight_temperature)
+            T_ab = weighted_svd(P_a.float(), V_a, w_a, P_b.float(), V_b, w_b, self.cfg.translation_only)
+        return Prediction(T_ab, V_a, V_b, w_a, w_b, attn_ab.float(), attn_ba.float())
