@@ -7,7 +7,8 @@ one-line message on stderr and exit code 2; ``--debug`` shows the traceback inst
 
 from __future__ import annotations
 
-import click
+import warnings
+
 import typer
 from typer.core import TyperGroup
 
@@ -21,14 +22,14 @@ from taxpose_cli.errors import TaxposeError
 class _Group(TyperGroup):
     """Turns a TaxposeError raised anywhere in a command into one line on stderr and its exit code."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except TaxposeError as err:
             if _state["debug"]:
                 raise
             typer.echo(f"error: {err}", err=True)
-            raise click.exceptions.Exit(err.exit_code) from None
+            raise typer.Exit(err.exit_code) from None
 
 
 app = typer.Typer(
@@ -63,8 +64,14 @@ app.command("train")(train_cmd.train)
 app.command("predict")(predict_cmd.predict)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings as one line on stderr ("warning: ..."), without source lines."""
+    typer.echo(f"warning: {message}", err=True)
+
+
 def main() -> None:
     """Entry point of the `taxpose` console script."""
+    warnings.showwarning = _show_warning
     app()
 
 

@@ -42,11 +42,12 @@ class atomic_write:
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            os.replace(self.tmp, self.final)
-        else:
-            try:
-                self.tmp.unlink()
-            except FileNotFoundError:
-                pass
+        try:
+            if exc_type is None:
+                os.replace(self.tmp, self.final)
+                return False
+        except OSError:
+            self.tmp.unlink(missing_ok=True)
+            raise
+        self.tmp.unlink(missing_ok=True)
         return False

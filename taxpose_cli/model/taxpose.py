@@ -99,9 +99,9 @@ def soft_correspondence(weights: torch.Tensor, target: torch.Tensor) -> torch.Te
     Computed as ``c + Σ_j w_ij (y_j − c)`` with c the target's mean, equal to Eq. 5 when rows sum to
     1 and exactly translation-equivariant even when low-precision weights sum to 1 only roughly.
     """
-    target = target.float()
+    target = target.to(torch.promote_types(target.dtype, torch.float32))
     c = target.mean(dim=1, keepdim=True)  # (B, 1, 3)
-    return c + weights.float() @ (target - c)
+    return c + weights.to(target.dtype) @ (target - c)
 
 
 def dot_product_weights(psi_a: torch.Tensor, psi_b: torch.Tensor) -> torch.Tensor:
@@ -164,8 +164,8 @@ class TAXPose(nn.Module):
             V_a = soft_correspondence(attn_ab, P_b)  # (B, N, 3), equivariant to P_b's translation
             V_b = soft_correspondence(attn_ba, P_a)  # (B, M, 3)
             if delta_a is not None:  # residuals are translation-invariant
-                V_a, V_b = V_a + delta_a.float(), V_b + delta_b.float()
+                V_a, V_b = V_a + delta_a.to(V_a.dtype), V_b + delta_b.to(V_b.dtype)
             w_a = normalise_weights(logit_a, self.cfg.weights, self.cfg.weight_temperature)
             w_b = normalise_weights(logit_b, self.cfg.weights, self.cfg.weight_temperature)
-            T_ab = weighted_svd(P_a.float(), V_a, w_a, P_b.float(), V_b, w_b, self.cfg.translation_only)
+            T_ab = weighted_svd(P_a, V_a, w_a, P_b, V_b, w_b, self.cfg.translation_only)
         return Prediction(T_ab, V_a, V_b, w_a, w_b, attn_ab.float(), attn_ba.float())

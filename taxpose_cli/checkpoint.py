@@ -1,0 +1,88 @@
+"""Checkpoints: written atomically, read only with ``torch.load(weights_only=True)``.
+
+A checkpoint is a plain dict of tensors and primitive values::
+
+    format            int, taxpose_cli.CHECKPOINT_FORMAT
+    taxpose_version   str
+    kind              "taxpose-model"
+    task              str, the task it was trained for ("" if none)
+    goal_names        list[str], for goal-conditioned models
+    config            the resolved Config as nested dicts
+    model             the network's state_dict (float32, or float16 in shipped files)
+    step              int, optimiser steps done
+    optimizer         Adam state (training checkpoints only)
+    sampler_states    per-process RNG states of the sample stream (training checkpoints only)
+    metrics           the last validation metrics
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from taxpose_cli import CHECKPOINT_FORMAT, __version__
+from taxpose_cli.errors import TaxposeError, atomic_write
+
+KIND = "taxpose-model"
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` (plus format/version keys) to ``path`` atomically."""
+    data = {"format": CHECKPOINT_FORMAT, "taxpose_version": __version__, "kind": KIND, **payload}
+    with atomic_write(path) as tmp:
+        torch.save(data, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> dict[str, Any]:
+    """Read and check a checkpoint; every problem is a TaxposeError naming the file.
+
+    ``task``: if given, a checkpoint trained for another task is refused.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise TaxposeError(path, "no such checkpoint")
+    if path.is_dir():
+        raise TaxposeError(path, "is a directory, not a checkpoint")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).splitlines()[0] if str(err) else ""
+        if "weights_only" in str(err) or "Unsupported global" in str(err) or "GLOBAL" in str(err):
+            raise TaxposeError(path, "refused: this file would run code when unpickled "
+                                     "(only plain tensors and values are accepted)") from None
+        raise TaxposeError(path, f"corrupted checkpoint ({first or 'unpickling failed'})") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise TaxposeError(path, f"corrupted or not a checkpoint ({first})") from None
+    if not isinstance(data, dict) or data.get("kind") != KIND:
+        raise TaxposeError(path, "not a taxpose model checkpoint")
+    if data.get("format") != CHECKPOINT_FORMAT:
+        raise TaxposeError(path, f"checkpoint format {data.get('format')} (taxpose {data.get('taxpose_version')}); "
+                                 f"this taxpose reads format {CHECKPOINT_FORMAT}")
+    for key in ("config", "model", "step"):
+        if key not in data:
+            raise TaxposeError(path, f"checkpoint lacks '{key}'")
+    if task is not None and data.get("task") and data["task"] != task:
+        raise TaxposeError(path, f"checkpoint is for task {data['task']!r}, not {task!r}")
+    return data
+
+
+def build_model(data: dict[str, Any], path: str | os.PathLike = "checkpoint"):
+    """The TAXPose network of a loaded checkpoint, in float32 and eval mode."""
+    from taxpose_cli.config import from_dict
+    from taxpose_cli.model.taxpose import TAXPose
+
+    cfg = from_dict(data["config"], str(path))
+    model = TAXPose(cfg.model)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise TaxposeError(path, f"weights do not fit the model in its config ({str(err).splitlines()[0]})") from None
+    return model.eval(), cfg

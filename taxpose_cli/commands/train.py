@@ -1,0 +1,92 @@
+"""`taxpose train`: train a TAX-Pose model on an HDF5 dataset of demonstrations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def train(
+    data: Path = typer.Argument(..., help="HDF5 dataset of demos (see `taxpose data info`)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory: config, metrics, checkpoints, model.pt."),
+    val: Optional[Path] = typer.Option(None, "--val", help="HDF5 dataset of held-out demos for validation."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML or YAML file of settings."),
+    set_: List[str] = typer.Option([], "--set", help="Override a setting: --set train.steps=100 (repeatable)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16 (auto: bf16 where fast)."),
+    task: Optional[str] = typer.Option(None, "--task", help="Task name (default: the dataset's `task` attribute)."),
+):
+    """Train a TAX-Pose model (App. E) on demos stored in HDF5.
+
+    Settings come from the dataclass defaults, then the task plugin's defaults, then --config, then
+    each --set. Under `torchrun --nproc_per_node N` training is data-parallel.
+
+    Example: taxpose train data/ndf/mug_place.h5 -o runs/mug_place --set train.steps=2000
+    """
+    import warnings
+
+    from rich.console import Console
+
+    from taxpose_cli.config import resolve
+    from taxpose_cli.dataset import Dataset
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.plugins import find_task
+    from taxpose_cli.training import train as run_training
+
+    console = Console(stderr=True)
+    ds = Dataset(data)
+    task_name = task or ds.info.task
+    found = find_task(task_name)
+    if found is None:
+        warnings.warn(f"no installed plugin provides task {task_name!r}: using the core defaults", stacklevel=1)
+    defaults = dict(found[1].train_defaults) if found else {}
+    goal_names = list(ds.info.goal_names)
+    if goal_names:
+        defaults.setdefault("model.num_goals", len(goal_names))
+    cfg = resolve(defaults, config, set_)
+    if goal_names and cfg.model.num_goals != len(goal_names):
+        raise TaxposeError(data, f"dataset has {len(goal_names)} goals but model.num_goals = {cfg.model.num_goals}")
+    if not goal_names and cfg.model.num_goals:
+        raise TaxposeError(data, "model.num_goals > 0 but the dataset has no goal_names")
+    val_demos = None
+    if val is not None:
+        vds = Dataset(val)
+        if list(vds.info.goal_names) != goal_names:
+            raise TaxposeError(val, "validation goal_names differ from the training dataset's")
+        val_demos = list(vds)
+    with _Progress(console) as progress:
+        metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
+                               resume=resume, device=device, precision=precision, progress=progress)
+    shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if not k.endswith("median"))
+    console.print(f"[green]done[/green]: {out / 'model.pt'}  ({shown})")
+
+
+class _Progress:
+    """A Rich progress bar with the loss terms, steps/s and ETA."""
+
+    def __init__(self, console):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
+                            TextColumn("{task.fields[terms]}"), console=console)
+        self.task = None
+        self.rate = None
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def __call__(self, step: int, total: int, terms: dict) -> None:
+        text = " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+        if self.task is None:
+            self.task = self.bar.add_task("train", total=total, completed=step - 1, rate="", terms=text)
+        self.bar.update(self.task, completed=step, terms=text)
+        speed = self.bar.tasks[0].speed
+        self.bar.update(self.task, rate=f"{speed:.2f} steps/s" if speed else "")

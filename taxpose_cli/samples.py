@@ -1,0 +1,117 @@
+"""Training samples (App. E.1): a demo, fresh random transforms T_α, T_β, downsampling.
+
+Each sample draws a demo (objects in their task pose, or with a stored ground-truth cross-pose
+T_demo), centres the pair on the action's mean, optionally occludes each cloud, downsamples each to
+N points, then moves the action by T_α and the anchor by T_β. The ground truth is
+``T_AB = T_β · T_demo · T_α⁻¹`` (App. E.1 with T_demo = I). The whole stream is seeded, and its
+state is saved in checkpoints so that a resumed run draws exactly the samples it would have drawn.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+from taxpose_cli import se3
+from taxpose_cli.sampling import downsample, occlude
+
+
+class Batch(NamedTuple):
+    P_a: torch.Tensor  # (B, N, 3) action points, moved by T_α
+    P_b: torch.Tensor  # (B, N, 3) anchor points, moved by T_β
+    T_gt: torch.Tensor  # (B, 4, 4) ground-truth cross-pose T_AB
+    goal: torch.Tensor  # (B,) goal index (-1 when not goal-conditioned)
+
+
+def random_transforms(n: int, mode: str, max_angle_deg: float, max_translation: float,
+                      gen: torch.Generator) -> torch.Tensor:
+    """(n, 4, 4) random rigid transforms: rotation "so3" | "yaw" | "none", then a translation."""
+    angle = math.radians(max_angle_deg)
+    if mode == "so3":
+        R = se3.random_rotation(n, angle, gen)
+    elif mode == "yaw":
+        R = se3.random_yaw(n, angle, gen)
+    else:
+        R = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
+    return se3.make_transform(R, se3.random_translation(n, max_translation, gen))
+
+
+class PairSampler:
+    """Draws batches of augmented (action, anchor) pairs from a list of demos."""
+
+    def __init__(self, demos: Sequence, cfg, seed: int, min_points: int = 20):
+        if not demos:
+            raise ValueError("no demos to sample from")
+        self.demos, self.cfg, self.min_points = list(demos), cfg, min_points
+        self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self._centred = [self._centre(d) for d in self.demos]
+        self._fps_cache: dict[tuple[int, str], np.ndarray] = {}
+
+    @staticmethod
+    def _centre(demo):
+        """Shift the pair so the action's mean is the origin; T_demo is conjugated accordingly."""
+        c = demo.action_points.astype(np.float64).mean(axis=0)
+        T = np.eye(4) if demo.transform is None else np.asarray(demo.transform, dtype=np.float64)
+        S = np.eye(4)
+        S[:3, 3] = -c
+        S_inv = np.eye(4)
+        S_inv[:3, 3] = c
+        return (demo.action_points - c).astype(np.float32), (demo.anchor_points - c).astype(np.float32), S @ T @ S_inv
+
+    def _downsample_all(self, items: list[tuple[int, str, np.ndarray, bool]]) -> list[np.ndarray]:
+        """Downsample (demo, role, points, occluded) items; all fresh FPS runs go in one batched call.
+
+        Un-occluded clouds reuse one of ``fps_variants`` cached FPS results (random starts).
+        """
+        cfg = self.cfg
+        if cfg.sampling != "fps":
+            return list(downsample([p for _, _, p, _ in items], cfg.num_points, cfg.sampling, self.rng))
+        out: list[np.ndarray | None] = [None] * len(items)
+        fresh, fresh_keys = [], []
+        for j, (i, role, points, occluded) in enumerate(items):
+            key = None if occluded else (i, role, int(self.rng.integers(cfg.fps_variants)))
+            if key is not None and key in self._fps_cache:
+                out[j] = self._fps_cache[key]
+            else:
+                fresh.append(j)
+                fresh_keys.append(key)
+        if fresh:
+            sampled = downsample([items[j][2] for j in fresh], cfg.num_points, "fps", self.rng)
+            for j, key, cloud in zip(fresh, fresh_keys, sampled):
+                out[j] = cloud
+                if key is not None:
+                    self._fps_cache[key] = cloud
+        return out  # type: ignore[return-value]
+
+    def batch(self, size: int) -> Batch:
+        cfg = self.cfg
+        items, T_demo, goals = [], [], []
+        for _ in range(size):
+            i = int(self.rng.integers(len(self.demos)))
+            a, b, T = self._centred[i]
+            for role, pts, flag in (("action", a, cfg.occlude_action), ("anchor", b, cfg.occlude_anchor)):
+                cut = occlude(pts, cfg, max(cfg.num_points, self.min_points), self.rng) if flag else pts
+                items.append((i, role, cut, cut is not pts))
+            T_demo.append(T)
+            goals.append(self.demos[i].goal)
+        clouds = self._downsample_all(items)
+        P_a, P_b = np.stack(clouds[0::2]), np.stack(clouds[1::2])  # (B, N, 3) each
+        T_alpha = random_transforms(size, cfg.action_rotation, cfg.action_max_angle_deg,
+                                    cfg.action_max_translation, self.gen)
+        T_beta = random_transforms(size, cfg.anchor_rotation, cfg.anchor_max_angle_deg,
+                                   cfg.anchor_max_translation, self.gen)
+        P_a = se3.transform_points(T_alpha, torch.from_numpy(P_a).double())
+        P_b = se3.transform_points(T_beta, torch.from_numpy(P_b).double())
+        T_gt = T_beta @ torch.from_numpy(np.stack(T_demo)) @ se3.invert(T_alpha)  # T_β T_demo T_α⁻¹
+        return Batch(P_a.float(), P_b.float(), T_gt.float(), torch.tensor(goals, dtype=torch.long))
+
+    def state_dict(self) -> dict:
+        return {"numpy": self.rng.bit_generator.state, "torch": self.gen.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["numpy"]
+        self.gen.set_state(state["torch"])

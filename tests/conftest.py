@@ -1,0 +1,36 @@
+"""Shared fixtures: tiny procedural demos and the tiny model settings the CLI tests train with."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from taxpose_cli.dataset import Demo, write_dataset
+
+# A model small enough to train a few steps in seconds on 2 CPU cores.
+TINY = ["model.emb_dims=32", "model.ff_dims=64", "model.k=8", "sample.num_points=96", "train.batch_size=2",
+        "train.val_samples=4", "train.log_every=1"]
+
+
+def box_surface(n: int, size, rng: np.random.Generator) -> np.ndarray:
+    """n points on the surface of an axis-aligned box of the given size, centred at 0."""
+    p = rng.uniform(-0.5, 0.5, (n, 3))
+    face = rng.integers(0, 3, n)
+    p[np.arange(n), face] = np.sign(p[np.arange(n), face]) * 0.5
+    return p * np.asarray(size)
+
+
+def make_demo(rng: np.random.Generator, i: int = 0) -> Demo:
+    """An anchor (a plate with a post) and an action (a small box) beside the post, in task pose."""
+    anchor = np.concatenate([box_surface(400, [0.3, 0.2, 0.04], rng),
+                             box_surface(200, [0.05, 0.05, 0.2], rng) + [0.1, 0.05, 0.12]])
+    action = box_surface(200, [0.06, 0.04, 0.1], rng) + [-0.05, -0.03, 0.08]
+    return Demo(action.astype(np.float32), anchor.astype(np.float32), action_id=f"box{i}", anchor_id="post")
+
+
+@pytest.fixture
+def tiny_dataset(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "tiny.h5"
+    write_dataset(path, [make_demo(rng, i) for i in range(3)], task="test.place", phase="train", seed=0)
+    return path

@@ -1,0 +1,177 @@
+"""The network's invariances (App. B), its switches, its losses at the ground truth, and an overfit test."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from taxpose_cli import se3
+from taxpose_cli.losses import LossConfig, taxpose_loss
+from taxpose_cli.model.taxpose import ModelConfig, Prediction, TAXPose, precision_context
+from conftest import make_demo
+
+SMALL = dict(emb_dims=32, ff_dims=64, k=8)
+
+
+def clouds(seed=0, n=96, m=128):
+    g = torch.Generator().manual_seed(seed)
+    P_a = torch.randn(2, n, 3, generator=g) * 0.05 + 0.3
+    P_b = torch.randn(2, m, 3, generator=g) * 0.1 - 0.2
+    return P_a, P_b
+
+
+def trans(t):
+    T = torch.eye(4).expand(t.shape[0], 4, 4).clone()
+    T[:, :3, 3] = t
+    return T
+
+
+@pytest.mark.parametrize("cfg", [ModelConfig(**SMALL), ModelConfig(**SMALL, weights="softmax"),
+                                 ModelConfig(**SMALL, cross="mlp"), ModelConfig(**SMALL, correspondence="dot"),
+                                 ModelConfig(**SMALL, residuals=False, weights="uniform")])
+def test_translation_equivariance(cfg):
+    """Translating the inputs by t_α, t_β changes the prediction to Trans(t_β) T Trans(−t_α) (App. B).
+
+    In float64, so the check is tight even where the untrained model's SVD is ill-conditioned.
+    """
+    torch.manual_seed(0)
+    model = TAXPose(cfg).double().eval()
+    P_a, P_b = (p.double() for p in clouds())
+    t_a = torch.tensor([[0.5, -1.0, 2.0], [3.0, 0.2, -0.7]], dtype=torch.float64)
+    t_b = torch.tensor([[-2.0, 1.0, 0.3], [0.1, -4.0, 1.0]], dtype=torch.float64)
+    with torch.no_grad():
+        T = model(P_a, P_b).T_ab
+        T_moved = model(P_a + t_a[:, None], P_b + t_b[:, None]).T_ab
+    expected = trans(t_b).double() @ T @ trans(-t_a).double()
+    assert torch.allclose(T_moved, expected, atol=1e-5)
+    assert not torch.allclose(T_moved, T, atol=1e-2)  # the translation really changed the answer
+
+
+def test_equivariance_also_in_training_mode():
+    torch.manual_seed(1)
+    model = TAXPose(ModelConfig(**SMALL)).train()
+    P_a, P_b = clouds(1)
+    t_a, t_b = torch.tensor([[1.0, 2.0, 3.0]] * 2), torch.tensor([[-1.0, 0.0, 0.5]] * 2)
+    T = model(P_a, P_b).T_ab
+    T_moved = model(P_a + t_a[:, None], P_b + t_b[:, None]).T_ab
+    assert torch.allclose(T_moved, trans(t_b) @ T @ trans(-t_a), atol=2e-4)
+
+
+def test_prediction_does_not_depend_on_point_order():
+    torch.manual_seed(0)
+    model = TAXPose(ModelConfig(**SMALL)).eval()
+    P_a, P_b = clouds(2)
+    perm_a, perm_b = torch.randperm(P_a.shape[1]), torch.randperm(P_b.shape[1])
+    with torch.no_grad():
+        out = model(P_a, P_b)
+        out_p = model(P_a[:, perm_a], P_b[:, perm_b])
+    assert torch.allclose(out.T_ab, out_p.T_ab, atol=1e-5)
+    assert torch.allclose(out.V_a[:, perm_a], out_p.V_a, atol=1e-5)
+
+
+def test_outputs_shapes_and_normalisation():
+    model = TAXPose(ModelConfig(**SMALL)).eval()
+    P_a, P_b = clouds(3, n=40, m=70)
+    with torch.no_grad():
+        out = model(P_a, P_b)
+    assert out.T_ab.shape == (2, 4, 4) and out.V_a.shape == (2, 40, 3) and out.V_b.shape == (2, 70, 3)
+    assert out.attn_ab.shape == (2, 40, 70) and out.attn_ba.shape == (2, 70, 40)
+    assert torch.allclose(out.attn_ab.sum(-1), torch.ones(2, 40), atol=1e-5)
+    assert torch.allclose(out.w_a.sum(-1), torch.ones(2), atol=1e-5)
+    assert se3.is_rigid(out.T_ab)
+
+
+def test_switches_change_the_architecture():
+    base = TAXPose(ModelConfig(**SMALL))
+    assert base.action.residual is not None and base.action.weight is not None
+    assert TAXPose(ModelConfig(**SMALL, residuals=False)).action.residual is None
+    assert TAXPose(ModelConfig(**SMALL, weights="uniform")).action.weight is None
+    mlp = TAXPose(ModelConfig(**SMALL, cross="mlp"))
+    assert mlp.cfg.correspondence == "dot" and not hasattr(mlp.action.cross, "decoder")
+    assert TAXPose(ModelConfig(emb_dims=16, ff_dims=32, k=8)).action.embed.project[0].out_features == 16
+    P_a, P_b = clouds(4)
+    out = TAXPose(ModelConfig(**SMALL, translation_only=True)).eval()(P_a, P_b)
+    assert torch.allclose(out.T_ab[:, :3, :3], torch.eye(3).expand(2, 3, 3))
+    with pytest.raises(ValueError, match="model.cross"):
+        ModelConfig(cross="gnn")
+
+
+def test_goal_conditioning_changes_the_prediction():
+    torch.manual_seed(0)
+    model = TAXPose(ModelConfig(**SMALL, num_goals=3)).eval()
+    P_a, P_b = clouds(5)
+    with torch.no_grad():
+        T0 = model(P_a, P_b, torch.tensor([0, 0])).T_ab
+        T2 = model(P_a, P_b, torch.tensor([2, 2])).T_ab
+    assert not torch.allclose(T0, T2, atol=1e-4)
+    with pytest.raises(ValueError, match="goal"):
+        model(P_a, P_b)
+
+
+def test_losses_vanish_at_the_ground_truth():
+    g = torch.Generator().manual_seed(0)
+    T = se3.make_transform(se3.random_rotation(2, math.pi, g), se3.random_translation(2, 1.0, g)).float()
+    P_a, P_b = clouds(6)
+    V_a, V_b = se3.transform_points(T, P_a), se3.transform_points(se3.invert(T), P_b)
+    pred = Prediction(T, V_a, V_b, None, None, None, None)
+    terms = taxpose_loss(pred, T, P_a, P_b, LossConfig())
+    for value in terms:
+        assert float(value) < 1e-10
+    off = Prediction(T @ trans(torch.tensor([[0.1, 0, 0]] * 2)), V_a + 0.01, V_b, None, None, None, None)
+    bad = taxpose_loss(off, T, P_a, P_b, LossConfig())
+    assert bad.disp > 1e-3 and bad.corr > 1e-5 and bad.cons > 1e-5
+    zero = taxpose_loss(off, T, P_a, P_b, LossConfig(disp=0, cons=0, corr=1))
+    assert float(zero.total) == pytest.approx(float(bad.corr))
+
+
+def test_bf16_correspondences_match_fp32():
+    """Under bf16 autocast the correspondences stay close to fp32's and the geometry stays fp32.
+
+    (An untrained model's SVD is ill-conditioned, so its poses are compared in the overfit test.)
+    """
+    torch.manual_seed(0)
+    model = TAXPose(ModelConfig(**SMALL)).eval()
+    P_a, P_b = clouds(7)
+    with torch.no_grad():
+        out32 = model(P_a, P_b)
+        with precision_context("cpu", "bf16"):
+            out16 = model(P_a, P_b)
+    assert out16.T_ab.dtype == torch.float32 and out16.V_a.dtype == torch.float32
+    assert (out16.V_a - out32.V_a).norm(dim=-1).max() < 0.01  # clouds of ~0.1–0.3 m
+    assert (out16.V_b - out32.V_b).norm(dim=-1).max() < 0.01
+
+
+def test_small_model_overfits_one_pair():
+    """A small TAX-Pose fits one pair with a non-trivial cross-pose to under 5° and 1 cm."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    demo = make_demo(rng)
+    idx_a, idx_b = rng.choice(200, 96, replace=False), rng.choice(600, 128, replace=False)
+    P_a = torch.from_numpy(demo.action_points[idx_a])[None]
+    P_b = torch.from_numpy(demo.anchor_points[idx_b])[None]
+    g = torch.Generator().manual_seed(3)
+    T_alpha = se3.make_transform(se3.random_rotation(1, math.radians(120), g), se3.random_translation(1, 0.3, g)).float()
+    P_a = se3.transform_points(T_alpha, P_a)
+    T_gt = se3.invert(T_alpha)  # demo in task pose: T_AB = T_β T_α⁻¹ with T_β = I
+    model = TAXPose(ModelConfig(**SMALL))
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    for step in range(400):
+        pred = model(P_a, P_b)
+        loss = taxpose_loss(pred, T_gt, P_a, P_b, LossConfig()).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 20 == 19:
+            with torch.no_grad():
+                T = model.eval()(P_a, P_b).T_ab
+            model.train()
+            rot = se3.rotation_error_deg(T[:, :3, :3], T_gt[:, :3, :3]).item()
+            tr = se3.translation_error(T[:, :3, 3], T_gt[:, :3, 3]).item()
+            if rot < 5.0 and tr < 0.01:
+                break
+    assert rot < 5.0 and tr < 0.01, f"after {step + 1} steps: {rot:.2f}° {tr * 100:.2f} cm"
+    with torch.no_grad(), precision_context("cpu", "bf16"):
+        T16 = model.eval()(P_a, P_b).T_ab
+    assert se3.rotation_error_deg(T16[:, :3, :3], T_gt[:, :3, :3]).item() < 5.0
+    assert se3.translation_error(T16[:, :3, 3], T_gt[:, :3, 3]).item() < 0.01

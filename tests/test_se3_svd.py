@@ -1,0 +1,119 @@
+"""Property tests of the SE(3) helpers and the bidirectional weighted SVD (App. D, Eq. 13-15)."""
+
+import math
+
+import pytest
+import torch
+
+from taxpose_cli import se3
+from taxpose_cli.svd import rotation_from_covariance, weighted_svd
+
+
+def random_T(n, gen, max_t=1.0):
+    return se3.make_transform(se3.random_rotation(n, math.pi, gen), se3.random_translation(n, max_t, gen))
+
+
+@pytest.fixture
+def gen():
+    return torch.Generator().manual_seed(0)
+
+
+def test_random_rotations_are_proper_and_bounded(gen):
+    for max_deg in (10.0, 90.0, 180.0):
+        R = se3.random_rotation(500, math.radians(max_deg), gen)
+        assert torch.allclose(R.transpose(1, 2) @ R, torch.eye(3, dtype=R.dtype).expand(500, 3, 3), atol=1e-10)
+        assert torch.allclose(torch.det(R), torch.ones(500, dtype=R.dtype), atol=1e-10)
+        angles = se3.rotation_error_deg(R, torch.eye(3, dtype=R.dtype).expand(500, 3, 3))
+        assert angles.max() <= max_deg + 1e-6
+        assert angles.max() > 0.8 * max_deg  # the bound is reached, not just respected
+
+
+def test_uniform_rotation_angle_distribution(gen):
+    # Haar measure: the angle's CDF is (θ − sin θ)/π; its mean is π/2 + 2/π.
+    R = se3.random_rotation(20000, math.pi, gen)
+    theta = torch.deg2rad(se3.rotation_error_deg(R, torch.eye(3, dtype=R.dtype).expand_as(R)))
+    assert abs(theta.mean().item() - (math.pi / 2 + 2 / math.pi)) < 0.02
+
+
+def test_yaw_rotates_about_z_only(gen):
+    R = se3.random_yaw(100, math.pi, gen)
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=R.dtype)
+    assert torch.allclose(R @ z, z.expand(100, 3), atol=1e-12)
+
+
+def test_invert_and_transform_round_trip(gen):
+    T = random_T(8, gen)
+    P = torch.randn(8, 50, 3, dtype=torch.float64, generator=gen)
+    back = se3.transform_points(se3.invert(T), se3.transform_points(T, P))
+    assert torch.allclose(back, P, atol=1e-12)
+    assert torch.allclose(T @ se3.invert(T), torch.eye(4, dtype=T.dtype).expand(8, 4, 4), atol=1e-12)
+
+
+def test_rotation_error_known_value():
+    axis = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    R = se3.axis_angle_to_matrix(axis, torch.tensor([math.radians(30)], dtype=torch.float64))
+    assert se3.rotation_error_deg(R, torch.eye(3, dtype=torch.float64)[None]).item() == pytest.approx(30.0)
+    assert se3.translation_error(torch.tensor([1.0, 2.0, 2.0]), torch.zeros(3)).item() == pytest.approx(3.0)
+
+
+def test_svd_recovers_random_transforms_exactly(gen):
+    T = random_T(16, gen)
+    P_a = torch.randn(16, 100, 3, dtype=torch.float64, generator=gen)
+    P_b = torch.randn(16, 80, 3, dtype=torch.float64, generator=gen)
+    V_a = se3.transform_points(T, P_a)  # where A's points go
+    V_b = se3.transform_points(se3.invert(T), P_b)  # where B's points sit relative to A
+    w_a = torch.rand(16, 100, dtype=torch.float64, generator=gen)
+    w_b = torch.rand(16, 80, dtype=torch.float64, generator=gen)
+    for args in ((P_a, V_a, w_a, P_b, V_b, w_b), (P_a, V_a, None, P_b, V_b, None), (P_a, V_a)):
+        assert torch.allclose(weighted_svd(*args), T, atol=1e-9)
+
+
+def test_svd_det_is_plus_one_for_reflected_input(gen):
+    P = torch.randn(4, 60, 3, dtype=torch.float64, generator=gen)
+    mirror = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))
+    T = weighted_svd(P, P @ mirror)  # the best fit would be a reflection
+    assert torch.allclose(torch.det(T[:, :3, :3]), torch.ones(4, dtype=torch.float64), atol=1e-9)
+    H = torch.randn(32, 3, 3, dtype=torch.float64, generator=gen)
+    R = rotation_from_covariance(H)
+    assert torch.allclose(torch.det(R), torch.ones(32, dtype=torch.float64), atol=1e-9)
+
+
+def test_weights_lower_the_error_on_noisy_points(gen):
+    T = random_T(8, gen)
+    P = torch.randn(8, 200, 3, dtype=torch.float64, generator=gen)
+    V = se3.transform_points(T, P)
+    noisy = torch.zeros(8, 200, dtype=torch.bool)
+    noisy[:, :60] = True
+    V = V + noisy.unsqueeze(-1) * torch.randn(8, 200, 3, dtype=torch.float64, generator=gen)
+    w = torch.where(noisy, 1e-3, 1.0).double()
+    err = lambda T_hat: se3.rotation_error_deg(T_hat[:, :3, :3], T[:, :3, :3]).mean()  # noqa: E731
+    assert err(weighted_svd(P, V, w)) < 0.1 * err(weighted_svd(P, V))
+    assert err(weighted_svd(P, V, w)) < 1.0
+
+
+def test_translation_only_mode(gen):
+    t = torch.randn(4, 3, dtype=torch.float64, generator=gen)
+    P = torch.randn(4, 30, 3, dtype=torch.float64, generator=gen)
+    T = weighted_svd(P, P + t[:, None], translation_only=True)
+    assert torch.equal(T[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(4, 3, 3))
+    assert torch.allclose(T[:, :3, 3], t, atol=1e-12)
+
+
+def test_svd_gradients_are_finite_and_correct(gen):
+    P = torch.randn(1, 12, 3, dtype=torch.float64, generator=gen)
+    V = (se3.transform_points(random_T(1, gen), P) + 0.05 * torch.randn(1, 12, 3, dtype=torch.float64,
+                                                                        generator=gen)).requires_grad_()
+    w = torch.rand(1, 12, dtype=torch.float64, generator=gen).requires_grad_()
+    assert torch.autograd.gradcheck(lambda V, w: weighted_svd(P, V, w), (V, w))
+    T = weighted_svd(P.float(), V.float().detach().requires_grad_(), w.float())
+    T.sum().backward()
+
+
+def test_svd_stays_fp32_under_bf16_autocast(gen):
+    T = random_T(2, gen)
+    P = torch.randn(2, 64, 3, generator=gen)
+    V = se3.transform_points(T.float(), P)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        T_hat = weighted_svd(P, V)
+    assert T_hat.dtype == torch.float32
+    assert torch.allclose(T_hat, T.float(), atol=1e-4)
