@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -50,13 +51,14 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> dict[st
     if path.is_dir():
         raise TaxposeError(path, "is a directory, not a checkpoint")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's notes on pickle protocols
+            data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        first = str(err).splitlines()[0] if str(err) else ""
-        if "weights_only" in str(err) or "Unsupported global" in str(err) or "GLOBAL" in str(err):
+        if "global" in str(err).lower():  # the safe unpickler met a reference to a callable
             raise TaxposeError(path, "refused: this file would run code when unpickled "
                                      "(only plain tensors and values are accepted)") from None
-        raise TaxposeError(path, f"corrupted checkpoint ({first or 'unpickling failed'})") from None
+        raise TaxposeError(path, "corrupted or not a torch checkpoint (unpickling failed)") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise TaxposeError(path, f"corrupted or not a checkpoint ({first})") from None

@@ -193,7 +193,7 @@ def train(
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    val = fixed_batches(val_demos or demos, cfg, cfg.train.seed + 777, cfg.train.batch_size)
+    val = fixed_batches(val_demos or demos, cfg, cfg.train.seed + 777, cfg.train.batch_size) if dist.main else []
     val_name = "val" if val_demos else "fit"  # "fit": fixed fresh transforms of the training demos
     log = None
     if dist.main:
@@ -242,10 +242,9 @@ def train(
             now = time.perf_counter()
             log.write({"step": step, **values, "steps_per_s": steps_since / max(now - t_last, 1e-9)})
             t_last, steps_since = now, 0
-        if step % cfg.train.val_every == 0 or step == cfg.train.steps:
+        if dist.main and (step % cfg.train.val_every == 0 or step == cfg.train.steps):
             metrics = {f"{val_name}_{k}": v for k, v in evaluate(model, val, dev, prec).items()}
-            if dist.main:
-                log.write({"step": step, **metrics})
+            log.write({"step": step, **metrics})
         if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
             checkpoint(step, metrics)
     if dist.main:
@@ -254,8 +253,18 @@ def train(
                                                "metrics": metrics, "precision": prec})
         log.close()
     if dist.world > 1:
-        import torch.distributed as tdist
-
-        tdist.barrier()
-        tdist.destroy_process_group()
+        _check_replicas_agree(model, dist)
     return metrics
+
+
+def _check_replicas_agree(model: TAXPose, dist: Dist) -> None:
+    """After data-parallel training every process must hold the same weights; then leave the group."""
+    import torch.distributed as tdist
+
+    checksum = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().cpu().item()
+    sums: list = [None] * dist.world
+    tdist.all_gather_object(sums, checksum)
+    tdist.barrier()
+    tdist.destroy_process_group()
+    if any(abs(s - sums[0]) > 1e-9 * max(1.0, abs(sums[0])) for s in sums):
+        raise TaxposeError(None, f"data-parallel replicas disagree after training (weight sums {sums})")

@@ -25,6 +25,7 @@ def predict(
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
     seed: int = typer.Option(0, "--seed", help="Seed of the farthest-point downsampling."),
+    task: Optional[str] = typer.Option(None, "--task", help="Refuse a model trained for another task."),
 ):
     """Predict the cross-pose T_AB that puts ACTION where the task wants it relative to ANCHOR.
 
@@ -39,7 +40,7 @@ def predict(
         raise TaxposeError(None, "give either ACTION and ANCHOR clouds, or --pairs FILE.h5")
     if pairs is not None and (moved or render):
         raise TaxposeError("--pairs", "--moved and --render apply to a single pair only")
-    predictor = Predictor(model, device, precision, seed)
+    predictor = Predictor(model, device, precision, seed, task)
     if pairs is not None:
         result = predictor.batch(pairs, goal)
     else:
@@ -61,13 +62,13 @@ def _write_json(out: str, result: dict) -> None:
 class Predictor:
     """A loaded model and what it needs to predict for clouds of any size."""
 
-    def __init__(self, path: Path, device: str, precision: str, seed: int):
+    def __init__(self, path: Path, device: str, precision: str, seed: int, task: str | None = None):
         import hashlib
 
         from taxpose_cli.checkpoint import build_model, load_checkpoint
         from taxpose_cli.training import resolve_device, resolve_precision
 
-        data = load_checkpoint(path)
+        data = load_checkpoint(path, task)
         self.net, self.cfg = build_model(data, path)
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)

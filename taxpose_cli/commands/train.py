@@ -57,9 +57,14 @@ def train(
         if list(vds.info.goal_names) != goal_names:
             raise TaxposeError(val, "validation goal_names differ from the training dataset's")
         val_demos = list(vds)
-    with _Progress(console) as progress:
+    import os
+
+    main_process = os.environ.get("RANK", "0") == "0"
+    with _Progress(console, enabled=main_process) as progress:
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
                                resume=resume, device=device, precision=precision, progress=progress)
+    if not main_process:
+        return
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if not k.endswith("median"))
     console.print(f"[green]done[/green]: {out / 'model.pt'}  ({shown})")
 
@@ -67,12 +72,13 @@ def train(
 class _Progress:
     """A Rich progress bar with the loss terms, steps/s and ETA."""
 
-    def __init__(self, console):
+    def __init__(self, console, enabled: bool = True):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
-                            TextColumn("{task.fields[terms]}"), console=console)
+                            TextColumn("{task.fields[terms]}"), console=console,
+                            disable=not enabled)
         self.task = None
         self.rate = None
 
