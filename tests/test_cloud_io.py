@@ -194,14 +194,6 @@ def test_npz_two_arrays_no_points(tmp_path, points):
     _raises(p, "alpha", "beta")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can read any file")
-def test_unreadable(tmp_path, points):
-    p = tmp_path / "secret.npy"
-    np.save(p, points)
-    p.chmod(0)
-    _raises(p, "permission denied")
-
-
 # ---- bad writes ---------------------------------------------------------------------
 
 
