@@ -10,17 +10,21 @@ from __future__ import annotations
 import warnings
 
 import typer
-from typer.core import TyperGroup
 
 from taxpose_cli import __version__
 from taxpose_cli.commands import data as data_cmd
 from taxpose_cli.commands import predict as predict_cmd
 from taxpose_cli.commands import tasks as tasks_cmd
 from taxpose_cli.commands import train as train_cmd
+from taxpose_cli.commands.plugin_hooks import HookAwareGroup
 from taxpose_cli.errors import TaxposeError
 
-class _Group(TyperGroup):
-    """Turns a TaxposeError raised anywhere in a command into one line on stderr and its exit code."""
+
+class _Group(HookAwareGroup):
+    """The root group: mounts plugin commands (`eval`) and turns a TaxposeError raised anywhere in a
+    command into one line on stderr and its exit code."""
+
+    hooks = ("eval",)
 
     def invoke(self, ctx):
         try:

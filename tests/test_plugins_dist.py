@@ -10,6 +10,7 @@ import warnings
 
 import pytest
 import torch
+import typer
 from typer.testing import CliRunner
 
 from taxpose_cli import plugins
@@ -78,3 +79,28 @@ def test_two_process_torchrun_training(tmp_path, tiny_dataset):
     assert ckpt["step"] == 3 and len(ckpt["sampler_states"]) == 2
     assert ckpt["sampler_states"][0]["numpy"] != ckpt["sampler_states"][1]["numpy"]  # each rank its own stream
     assert proc.stdout.count("done:") + proc.stderr.count("done:") == 1  # only rank 0 reports
+
+
+def test_plugin_hooks_become_commands_only_when_offered():
+    calls = []
+
+    def generate(n: int = typer.Option(1, "-n", help="how many")):
+        """Make test demos."""
+        calls.append(("generate", n))
+
+    def evaluate(trials: int = typer.Option(2, "--trials")):
+        """Evaluate on the test benchmark."""
+        calls.append(("eval", trials))
+
+    assert "eval" not in runner.invoke(app, ["--help"]).output
+    assert "generate" not in runner.invoke(app, ["data", "--help"]).output
+    plugins.register(plugins.TaskPlugin("hooked", "0.1", "with hooks", tasks=[],
+                                        hooks={"generate": generate, "eval": evaluate}))
+    try:
+        assert "eval" in runner.invoke(app, ["--help"]).output
+        assert runner.invoke(app, ["data", "generate", "hooked", "-n", "7"]).exit_code == 0
+        assert runner.invoke(app, ["eval", "hooked", "--trials", "5"]).exit_code == 0
+        assert calls == [("generate", 7), ("eval", 5)]
+        assert runner.invoke(app, ["eval", "nope"]).exit_code == 2
+    finally:
+        plugins.unregister("hooked")

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(help="Inspect and make HDF5 datasets.", no_args_is_help=True)
+from taxpose_cli.commands.plugin_hooks import DataGroup
+
+app = typer.Typer(help="Inspect and make HDF5 datasets.", no_args_is_help=True, cls=DataGroup)
 
 
 @app.callback()
