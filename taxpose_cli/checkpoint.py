@@ -32,18 +32,19 @@ from taxpose_cli.errors import TaxposeError, atomic_write
 KIND = "taxpose-model"
 
 
-def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` (plus format/version keys) to ``path`` atomically."""
-    data = {"format": CHECKPOINT_FORMAT, "taxpose_version": __version__, "kind": KIND, **payload}
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any], kind: str = KIND) -> Path:
+    """Write ``payload`` (plus format/version/kind keys) to ``path`` atomically."""
+    data = {"format": CHECKPOINT_FORMAT, "taxpose_version": __version__, "kind": kind, **payload}
     with atomic_write(path) as tmp:
         torch.save(data, tmp)
     return Path(path)
 
 
-def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> dict[str, Any]:
+def load_checkpoint(path: str | os.PathLike, task: str | None = None, kind: str = KIND) -> dict[str, Any]:
     """Read and check a checkpoint; every problem is a TaxposeError naming the file.
 
-    ``task``: if given, a checkpoint trained for another task is refused.
+    ``task``: if given, a checkpoint trained for another task is refused. ``kind``: a model
+    (``taxpose-model``) or a pretrained embedding (``taxpose-embedding``).
     """
     path = Path(path)
     if not path.exists():
@@ -62,8 +63,9 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> dict[st
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise TaxposeError(path, f"corrupted or not a checkpoint ({first})") from None
-    if not isinstance(data, dict) or data.get("kind") != KIND:
-        raise TaxposeError(path, "not a taxpose model checkpoint")
+    if not isinstance(data, dict) or data.get("kind") != kind:
+        found = data.get("kind") if isinstance(data, dict) else None
+        raise TaxposeError(path, f"not a {kind} checkpoint" + (f" (it is a {found})" if found else ""))
     if data.get("format") != CHECKPOINT_FORMAT:
         raise TaxposeError(path, f"checkpoint format {data.get('format')} (taxpose {data.get('taxpose_version')}); "
                                  f"this taxpose reads format {CHECKPOINT_FORMAT}")

@@ -14,6 +14,7 @@ import typer
 from taxpose_cli import __version__
 from taxpose_cli.commands import data as data_cmd
 from taxpose_cli.commands import predict as predict_cmd
+from taxpose_cli.commands import pretrain as pretrain_cmd
 from taxpose_cli.commands import tasks as tasks_cmd
 from taxpose_cli.commands import train as train_cmd
 from taxpose_cli.commands.plugin_hooks import HookAwareGroup
@@ -64,6 +65,7 @@ def _main(
 
 app.command("tasks")(tasks_cmd.tasks)
 app.add_typer(data_cmd.app, name="data")
+app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)
 app.command("predict")(predict_cmd.predict)
 

@@ -68,6 +68,7 @@ class TrainConfig:
     val_every: int = 500  # steps between validations
     val_samples: int = 32  # validation pairs (fixed random transforms of the held-out demos)
     log_every: int = 10  # steps between metric lines
+    freeze_embedding: bool = False  # keep both DGCNNs fixed (Table 6 "no fine-tuning"; use with pretrained ones)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "checkpoint_every", "val_every", "val_samples", "log_every"):
@@ -84,6 +85,10 @@ class Config:
     sample: SampleConfig = field(default_factory=SampleConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def __post_init__(self):
+        if self.sample.num_points < self.model.k:
+            raise ValueError(f"sample.num_points = {self.sample.num_points} is fewer than model.k = {self.model.k}")
+
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return dataclasses.asdict(self)
 
@@ -93,12 +98,12 @@ def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
         raise ValueError(f"{name} = {value!r}; expected one of {', '.join(allowed)}")
 
 
-def _field_types(cls) -> dict[str, type]:
+def field_types(cls) -> dict[str, type]:
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
-def _coerce(key: str, value: Any, typ: type, where: str) -> Any:
+def coerce(key: str, value: Any, typ: type, where: str) -> Any:
     """Convert a value from a file or the command line to the field's type, or raise."""
     if isinstance(value, str) and typ is not str:
         text = value.strip()
@@ -124,21 +129,21 @@ def _coerce(key: str, value: Any, typ: type, where: str) -> Any:
 def apply_overrides(cfg: Config, overrides: dict[str, Any], where: str = "--set") -> Config:
     """A new Config with dotted ``overrides`` applied; unknown keys and wrong types are rejected."""
     data = cfg.to_dict()
-    sections = _field_types(Config)
+    sections = field_types(Config)
     for key, value in overrides.items():
         section, _, name = key.partition(".")
         if section not in sections or not name:
             raise TaxposeError(where, f"unknown setting {key!r} (sections: {', '.join(sections)})")
-        types = _field_types(sections[section])
+        types = field_types(sections[section])
         if name not in types:
             raise TaxposeError(where, f"unknown setting {key!r} (known in {section}: {', '.join(types)})")
-        data[section][name] = _coerce(key, value, types[name], where)
+        data[section][name] = coerce(key, value, types[name], where)
     return from_dict(data, where)
 
 
 def from_dict(data: dict[str, dict[str, Any]], where: str = "config") -> Config:
     """Build and validate a Config from nested dicts (every section optional)."""
-    sections = _field_types(Config)
+    sections = field_types(Config)
     unknown = set(data) - set(sections)
     if unknown:
         raise TaxposeError(where, f"unknown section(s) {', '.join(sorted(unknown))} (known: {', '.join(sections)})")
@@ -147,15 +152,18 @@ def from_dict(data: dict[str, dict[str, Any]], where: str = "config") -> Config:
         values = data.get(section, {}) or {}
         if not isinstance(values, dict):
             raise TaxposeError(where, f"section {section!r} must be a table of settings")
-        types = _field_types(cls)
+        types = field_types(cls)
         for name, value in values.items():
             if name not in types:
                 raise TaxposeError(where, f"unknown setting '{section}.{name}' (known: {', '.join(types)})")
         try:
-            built[section] = cls(**{n: _coerce(f"{section}.{n}", v, types[n], where) for n, v in values.items()})
+            built[section] = cls(**{n: coerce(f"{section}.{n}", v, types[n], where) for n, v in values.items()})
         except ValueError as err:
             raise TaxposeError(where, str(err)) from None
-    return Config(**built)
+    try:
+        return Config(**built)
+    except ValueError as err:
+        raise TaxposeError(where, str(err)) from None
 
 
 def flatten(data: dict[str, dict[str, Any]]) -> dict[str, Any]:

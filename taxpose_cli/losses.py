@@ -68,3 +68,26 @@ def taxpose_loss(pred, T_gt: torch.Tensor, P_a: torch.Tensor, P_b: torch.Tensor,
     cons = consistency_loss(pred.V_a, pred.V_b, pred.T_ab, P_a, P_b)
     total = cfg.disp * disp + cfg.cons * cons + cfg.corr * corr
     return LossTerms(total, disp.detach(), corr.detach(), cons.detach())
+
+
+def weighted_infonce(phi: torch.Tensor, psi: torch.Tensor, points: torch.Tensor,
+                     lam: float = 10.0, tau: float = 0.1) -> torch.Tensor:
+    """The weighted contrastive pretraining loss L_wc (App. E.2, Eq. 19–21), mean over points and batch.
+
+    phi (B, N, C): embedding of a cloud; psi (B, N, C): embedding of the same points after a random
+    SE(3) transform; points (B, N, 3): the cloud. Features are L2-normalised per point and similarities
+    divided by the temperature τ (as the authors do). The logit of a negative pair (i, j ≠ i) is scaled
+    by d_ij = tanh(λ‖p_i − p_j‖) / μ with μ the largest such value of the cloud (Eq. 20–21), so that
+    near neighbours, which are legitimately similar, are pushed apart less; the positive keeps weight 1.
+    """
+    phi = torch.nn.functional.normalize(phi.float(), dim=-1)
+    psi = torch.nn.functional.normalize(psi.float(), dim=-1)
+    sim = phi @ psi.transpose(1, 2) / tau  # (B, N, N): φ_iᵀψ_j / τ
+    dist = torch.cdist(points.float(), points.float())  # (B, N, N)
+    d = torch.tanh(lam * dist)
+    d = d / d.amax(dim=(1, 2), keepdim=True).clamp_min(1e-12)  # Eq. 21: μ = max tanh(λ‖p_i − p_j‖)
+    eye = torch.eye(points.shape[1], dtype=torch.bool, device=points.device)
+    d = torch.where(eye, torch.ones_like(d), d)  # Eq. 20: 1 on the diagonal
+    logits = d * sim
+    target = torch.arange(points.shape[1], device=points.device).expand(points.shape[0], -1)
+    return torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1))

@@ -39,6 +39,20 @@ class Task:
 
 
 @dataclass
+class Category:
+    """An object category a plugin can sample clouds of, for embedding pretraining (App. E.2).
+
+    ``instances(split)`` lists instance ids ("train" / "test"); ``sample_cloud(instance, rng)``
+    returns one observed cloud (K, 3) in metres of that instance, as the task would see it.
+    """
+
+    name: str
+    description: str
+    instances: Callable[[str], list[str]]
+    sample_cloud: Callable[[str, Any], Any]
+
+
+@dataclass
 class TaskPlugin:
     """What an entry point of the ``taxpose.tasks`` group points at."""
 
@@ -46,6 +60,7 @@ class TaskPlugin:
     version: str
     description: str
     tasks: list[Task]
+    categories: list[Category] = field(default_factory=list)
     # Optional hooks that later subcommands look up by name (e.g. "generate", "evaluate").
     hooks: dict[str, Callable[..., Any]] = field(default_factory=dict)
 
@@ -83,6 +98,10 @@ def load_plugins() -> list[TaskPlugin]:
 
 def all_tasks() -> dict[str, tuple[TaskPlugin, Task]]:
     return {t.name: (p, t) for p in load_plugins() for t in p.tasks}
+
+
+def all_categories() -> dict[str, tuple[TaskPlugin, Category]]:
+    return {c.name: (p, c) for p in load_plugins() for c in p.categories}
 
 
 def find_task(name: str) -> tuple[TaskPlugin, Task] | None:

@@ -87,7 +87,7 @@ def init_distributed(device: torch.device) -> Dist:
 @torch.no_grad()
 def evaluate(model: TAXPose, batches: Sequence, device, precision: str) -> dict[str, float]:
     """Mean rotation (°) and translation (m) errors of the predicted T_AB on fixed batches."""
-    was_training = model.training
+    modes = [m.training for m in model.modules()]
     model.eval()
     rot, trans = [], []
     for b in batches:
@@ -96,7 +96,8 @@ def evaluate(model: TAXPose, batches: Sequence, device, precision: str) -> dict[
         T_pred, T_gt = pred.T_ab.cpu().double(), b.T_gt.double()
         rot.append(se3.rotation_error_deg(T_pred[:, :3, :3], T_gt[:, :3, :3]))
         trans.append(se3.translation_error(T_pred[:, :3, 3], T_gt[:, :3, 3]))
-    model.train(was_training)
+    for m, mode in zip(model.modules(), modes):
+        m.training = mode
     rot_all, trans_all = torch.cat(rot), torch.cat(trans)
     return {"rot_err_deg": float(rot_all.mean()), "trans_err_m": float(trans_all.mean()),
             "rot_err_deg_median": float(rot_all.median()), "trans_err_m_median": float(trans_all.median())}
@@ -152,10 +153,13 @@ def train(
     device: str = "auto",
     precision: str = "auto",
     progress: Callable | None = None,
+    pretrained: dict[str, Path] | None = None,
 ) -> dict:
     """Train a TAX-Pose model on ``demos``; returns the final validation metrics.
 
     ``progress(step, total, terms: dict)`` is called after every step on the main process.
+    ``pretrained``: {"action": path, "anchor": path} embedding checkpoints of ``taxpose pretrain``
+    loaded into the DGCNNs before training (ignored on resume, where the checkpoint has the weights).
     """
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
@@ -189,6 +193,15 @@ def train(
         if len(sampler_states) != dist.world:
             raise TaxposeError(last, f"checkpoint was written by {len(sampler_states)} processes, not {dist.world}")
         sampler.load_state_dict(sampler_states[dist.rank])
+    elif pretrained:
+        from taxpose_cli.pretraining import load_embedding
+
+        for role, path in pretrained.items():
+            getattr(model, role).embed.load_state_dict(load_embedding(path, cfg.model))
+    embeds = (model.action.embed, model.anchor.embed)
+    if cfg.train.freeze_embedding:
+        for p in (p for e in embeds for p in e.parameters()):
+            p.requires_grad_(False)
     net = model
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -218,7 +231,14 @@ def train(
         save_checkpoint(last, payload)
 
     metrics: dict = dict(state.get("metrics", {})) if state else {}
-    model.train()
+
+    def train_mode() -> None:
+        model.train()
+        if cfg.train.freeze_embedding:  # frozen: batch-norm statistics stay fixed too
+            for e in embeds:
+                e.eval()
+
+    train_mode()
     t_last, steps_since = time.perf_counter(), 0
     for step in range(start_step + 1, cfg.train.steps + 1):
         b = sampler.batch(cfg.train.batch_size)

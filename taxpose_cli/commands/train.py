@@ -18,6 +18,12 @@ def train(
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16 (auto: bf16 where fast)."),
     task: Optional[str] = typer.Option(None, "--task", help="Task name (default: the dataset's `task` attribute)."),
+    pretrained_action: Optional[Path] = typer.Option(None, "--pretrained-action",
+                                                     help="Embedding checkpoint of `taxpose pretrain` for the action."),
+    pretrained_anchor: Optional[Path] = typer.Option(None, "--pretrained-anchor",
+                                                     help="Embedding checkpoint of `taxpose pretrain` for the anchor."),
+    freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
+                                          help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
 ):
     """Train a TAX-Pose model (App. E) on demos stored in HDF5.
 
@@ -46,7 +52,10 @@ def train(
     goal_names = list(ds.info.goal_names)
     if goal_names:
         defaults.setdefault("model.num_goals", len(goal_names))
+    if freeze_embedding:
+        set_ = [*set_, "train.freeze_embedding=true"]
     cfg = resolve(defaults, config, set_)
+    pretrained = {role: path for role, path in (("action", pretrained_action), ("anchor", pretrained_anchor)) if path}
     if goal_names and cfg.model.num_goals != len(goal_names):
         raise TaxposeError(data, f"dataset has {len(goal_names)} goals but model.num_goals = {cfg.model.num_goals}")
     if not goal_names and cfg.model.num_goals:
@@ -62,7 +71,8 @@ def train(
     main_process = os.environ.get("RANK", "0") == "0"
     with _Progress(console, enabled=main_process) as progress:
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
-                               resume=resume, device=device, precision=precision, progress=progress)
+                               resume=resume, device=device, precision=precision, progress=progress,
+                               pretrained=pretrained)
     if not main_process:
         return
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if not k.endswith("median"))
@@ -72,10 +82,10 @@ def train(
 class _Progress:
     """A Rich progress bar with the loss terms, steps/s and ETA."""
 
-    def __init__(self, console, enabled: bool = True):
+    def __init__(self, console, enabled: bool = True, label: str = "train"):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+        self.bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
                             TextColumn("{task.fields[terms]}"), console=console,
                             disable=not enabled)
