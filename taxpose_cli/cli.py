@@ -13,6 +13,7 @@ import typer
 
 from taxpose_cli import __version__
 from taxpose_cli.commands import data as data_cmd
+from taxpose_cli.commands import plan as plan_cmd
 from taxpose_cli.commands import predict as predict_cmd
 from taxpose_cli.commands import pretrain as pretrain_cmd
 from taxpose_cli.commands import tasks as tasks_cmd
@@ -68,6 +69,7 @@ app.add_typer(data_cmd.app, name="data")
 app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)
 app.command("predict")(predict_cmd.predict)
+app.command("plan")(plan_cmd.plan)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):

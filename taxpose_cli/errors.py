@@ -31,6 +31,8 @@ class atomic_write:
     """Context manager yielding a temporary path that is renamed onto ``final`` on success.
 
     On an exception the temporary file is removed, so no half-written output is ever left.
+    A target that exists but is not a regular file (``/dev/null``, a FIFO) is never replaced:
+    the finished temporary file's bytes are copied into it.
     """
 
     def __init__(self, final: str | os.PathLike):
@@ -44,7 +46,12 @@ class atomic_write:
     def __exit__(self, exc_type, exc, tb):
         try:
             if exc_type is None:
-                os.replace(self.tmp, self.final)
+                if self.final.exists() and not self.final.is_file() and not self.final.is_dir():
+                    with open(self.final, "wb") as f:
+                        f.write(self.tmp.read_bytes())
+                    self.tmp.unlink()
+                else:
+                    os.replace(self.tmp, self.final)
                 return False
         except OSError:
             self.tmp.unlink(missing_ok=True)

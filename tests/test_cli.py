@@ -40,7 +40,7 @@ def trained(tmp_path_factory):
 def test_help_lists_the_commands():
     result = invoke("--help")
     assert result.exit_code == 0
-    for command in ("train", "predict", "tasks", "data"):
+    for command in ("pretrain", "train", "predict", "plan", "tasks", "data"):
         assert command in result.output
 
 
@@ -245,3 +245,15 @@ def test_goal_conditioned_training_and_prediction(tmp_path):
     assert json.loads(left.stdout)["transform"] != json.loads(right.stdout)["transform"]
     missing = invoke(*base)
     assert missing.exit_code == 2 and "goal-conditioned" in missing.output
+
+
+def test_outputs_into_special_files_do_not_replace_them(tmp_path, trained, pair_files):
+    import os
+    import stat
+
+    _, out = trained
+    a, b = pair_files
+    device = "/dev/null"
+    result = invoke("predict", a, b, "-m", out / "model.pt", "-o", device)
+    assert result.exit_code == 0, result.output
+    assert stat.S_ISCHR(os.stat(device).st_mode)  # still the device, not a regular file

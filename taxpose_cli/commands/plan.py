@@ -1,0 +1,240 @@
+"""`taxpose plan`: a collision-free path of the action object to its predicted goal pose, as path.json.
+
+Frames: all clouds and poses are in the frame of the input files (metres). Each pose is a 4×4
+transform of the action cloud as observed (``p' = R p + t`` on column vectors, ``P @ R.T + t``
+on row arrays); the first pose is the identity and the last the goal (pose.json's
+``transform``, or the model's prediction with ``--model``).
+
+Outcomes: 0 success; 3 goal_in_collision; 4 start_in_collision; 5 no_path (path.json is
+written in every outcome, with its status); 2 bad input (TaxposeError, nothing written).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+CONVENTION = ("each pose maps the action cloud's points, as observed, in the frame of the input files, to "
+              "their place along the path in the same frame: p' = R p + t for column vectors (for a row "
+              "array P: P @ R.T + t). 4x4 homogeneous, nested lists, row-major; poses[0] is the identity "
+              "and poses[-1] the goal; consecutive poses differ by at most step_m of centroid travel and "
+              "step_deg of rotation, and every pose was collision-checked.")
+RIGID_ATOL = 1e-3  # float32 predictions are orthonormal to ~1e-6
+
+
+def plan(
+    action: Path = typer.Argument(..., help="Action cloud (.ply .pcd .xyz .npy .npz), at its observed pose."),
+    anchor: Path = typer.Argument(..., help="Anchor cloud (.ply .pcd .xyz .npy .npz)."),
+    pose: Optional[Path] = typer.Option(None, "--pose", "-p", help="pose.json of `taxpose predict`: the goal."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Predict the goal with this checkpoint instead."),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal name or index (goal-conditioned models)."),
+    out: str = typer.Option("-", "--out", "-o", help="path.json path, or - for stdout."),
+    planner: str = typer.Option("RRTConnect", "--planner", help="OMPL geometric planner (RRTConnect, RRT, RRTstar, PRM, KPIECE1, BITstar, ...)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the planner and of the path shortcutting."),
+    max_checks: int = typer.Option(50_000, "--max-checks", help="Collision checks the search may spend."),
+    voxel: float = typer.Option(0.005, "--voxel", help="Voxel size (m) of the meshes built from the clouds."),
+    support_z: Optional[float] = typer.Option(None, "--support-z", help="Height of the table plane (default: lowest z of both clouds)."),
+    no_support: bool = typer.Option(False, "--no-support", help="No table plane."),
+    render: Optional[Path] = typer.Option(None, "--render", help="PNG: anchor red, start blue, goal green, path grey."),
+):
+    """Plan a collision-free SE(3) path that moves ACTION from where it is to its goal relative to ANCHOR.
+
+    Examples:
+      taxpose plan mug.ply rack.ply --pose pose.json -o path.json
+      taxpose plan mug.ply rack.ply -m runs/mug_place/model.pt -o - --render path.png
+    """
+    import numpy as np
+
+    from taxpose_cli.cloud_io import read_cloud
+    from taxpose_cli.errors import TaxposeError
+
+    if (pose is None) == (model is None):
+        raise TaxposeError(None, "give the goal as either --pose pose.json or --model CKPT")
+    for name, value, ok in (("--voxel", voxel, math.isfinite(voxel) and voxel > 0),
+                            ("--max-checks", max_checks, max_checks >= 1),
+                            ("--seed", seed, 0 <= seed < 2**32 - 1),
+                            ("--support-z", support_z, support_z is None or math.isfinite(support_z))):
+        if not ok:
+            raise TaxposeError(name, f"invalid value {value!r}")
+    pts_a, pts_b = read_cloud(action), read_cloud(anchor)
+    if pose is not None:
+        T_goal, source = load_pose(pose), {"pose": str(pose)}
+    else:
+        from taxpose_cli.commands.predict import Predictor
+
+        predictor = Predictor(model, "auto", "auto", seed)
+        T_goal = _orthonormal(np.asarray(predictor.single(action, anchor, goal, None, None)["transform"], dtype=np.float64))
+        source = {"model": predictor.model_info}
+    record, result, _ = run_plan(pts_a, pts_b, T_goal, planner=planner, seed=seed, max_checks=max_checks,
+                                     voxel=voxel, support_z=support_z, support=not no_support)
+    record["inputs"] = {"action": str(action), "anchor": str(anchor), "action_points": len(pts_a),
+                        "anchor_points": len(pts_b), **source}
+    write_json(out, record)
+    if render is not None:
+        render_path(render, pts_b, pts_a, T_goal, result.poses, title=f"{action.name} → {anchor.name}: {result.status}")
+    where = "" if out == "-" else f" ({out} written)"
+    typer.echo(f"plan: {result.status}: {result.message}{where}", err=True)
+    if result.exit_code:
+        raise typer.Exit(result.exit_code)
+
+
+def load_pose(path: Path):
+    """The 4×4 rigid ``transform`` of a pose.json (rotation re-orthonormalised); TaxposeError otherwise."""
+    import numpy as np
+
+    from taxpose_cli.errors import TaxposeError
+
+    path = Path(path)
+    if not path.exists():
+        raise TaxposeError(path, "no such file")
+    if path.is_dir():
+        raise TaxposeError(path, "is a directory, not a pose.json")
+    try:
+        data = json.loads(path.read_text())
+    except UnicodeDecodeError:
+        raise TaxposeError(path, "not a JSON file (not UTF-8 text)") from None
+    except json.JSONDecodeError as err:
+        raise TaxposeError(path, f"not valid JSON ({err.msg} at line {err.lineno})") from None
+    except OSError as err:
+        raise TaxposeError(path, f"cannot read: {err.strerror or err}") from None
+    if not isinstance(data, dict) or "transform" not in data:
+        hint = " (a batch file of `predict --pairs`: give one pair's pose.json)" if isinstance(data, dict) and "results" in data else ""
+        raise TaxposeError(path, f"no 'transform' key: expected the pose.json of `taxpose predict`{hint}")
+    try:
+        T = np.asarray(data["transform"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TaxposeError(path, "'transform' is not a 4x4 array of numbers") from None
+    if T.shape != (4, 4):
+        raise TaxposeError(path, f"'transform' has shape {T.shape}, expected (4, 4)")
+    if not np.isfinite(T).all():
+        raise TaxposeError(path, "'transform' contains NaN or infinite values")
+    R = T[:3, :3]
+    if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R.T @ R, np.eye(3), atol=RIGID_ATOL)
+            or np.linalg.det(R) <= 0):
+        raise TaxposeError(path, "'transform' is not a rigid transform (needs an orthonormal rotation with "
+                                 "determinant +1 and a last row of 0 0 0 1)")
+    return _orthonormal(T)
+
+
+def _orthonormal(T):
+    """T (4, 4) with its rotation replaced by the nearest rotation matrix (float32 predictions)."""
+    import numpy as np
+
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T = np.array(T, dtype=np.float64)
+    T[:3, :3] = U @ Vt
+    return T
+
+
+def run_plan(pts_a, pts_b, T_goal, *, planner: str = "RRTConnect", seed: int = 0, max_checks: int = 50_000,
+             voxel: float = 0.005, support_z: float | None = None, support: bool = True, simplify_checks: int = 2_000):
+    """Mesh, check and plan: (path.json record, PlanResult, (checker, reconstructions)).
+
+    The table plane sits at ``support_z`` (default: the lowest point of both clouds), lowered by
+    how far the reconstructed meshes reach below their clouds (:func:`table_height`).
+    """
+    import importlib
+
+    import numpy as np
+
+    from taxpose_cli import __version__
+    from taxpose_cli.errors import TaxposeError
+
+    for module, package in (("ompl", "ompl"), ("fcl", "python-fcl"), ("skimage", "scikit-image"), ("trimesh", "trimesh")):
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise TaxposeError(None, f"`taxpose plan` needs {package} ({err}): pip install {package}") from None
+    from taxpose_cli.planning.collision import CollisionChecker, table_height
+    from taxpose_cli.planning.meshing import reconstruct
+    from taxpose_cli.planning.planner import PlanSettings, plan_path, resolve_planner
+
+    planner = resolve_planner(planner)[0]  # an unknown name fails before the meshing
+    settings = PlanSettings(planner=planner, seed=seed, max_checks=max_checks, simplify_checks=simplify_checks)
+    rec_a = reconstruct(pts_a, voxel, where="action cloud")
+    rec_b = reconstruct(pts_b, voxel, where="anchor cloud")
+    table_z = None
+    if support:
+        support_z = float(min(pts_a[:, 2].min(), pts_b[:, 2].min())) if support_z is None else float(support_z)
+        table_z = table_height([pts_a, pts_b], [rec_a, rec_b], support_z)
+    checker = CollisionChecker(rec_b, rec_a, table_z)
+    result = plan_path(checker, pts_a, pts_b, T_goal, settings)
+    record = {
+        "status": result.status, "exit_code": result.exit_code, "message": result.message,
+        "planner": result.planner, "seed": result.seed, "checks": result.checks,
+        "search_checks": result.search_checks, "max_checks": max_checks, "simplify_checks": simplify_checks,
+        "path_length": result.path_length, "rotation_deg": result.rotation_deg,
+        "penetration_depth": result.penetration_depth, "num_poses": len(result.poses),
+        "poses": [T.tolist() for T in result.poses], "goal_transform": np.asarray(T_goal).tolist(),
+        "convention": CONVENTION,
+        "settings": {"voxel": voxel, "support_z": support_z if support else None, "table_z": table_z,
+                     "step_m": settings.step_m, "step_deg": settings.step_deg,
+                     "centroid_bounds": {"low": result.bounds[0], "high": result.bounds[1]},
+                     "action_mesh_faces": len(rec_a.mesh.faces), "anchor_mesh_faces": len(rec_b.mesh.faces)},
+        "taxpose_version": __version__,
+    }
+    return record, result, (checker, rec_a, rec_b)
+
+
+def write_json(out: str, record: dict) -> None:
+    """Write ``record`` as JSON to the file ``out`` atomically, or to stdout for ``-``."""
+    from taxpose_cli.errors import TaxposeError, atomic_write
+
+    text = json.dumps(record, indent=1) + "\n"
+    if out == "-":
+        typer.echo(text, nl=False)
+        return
+    if os.path.isdir(out):
+        raise TaxposeError(out, "is a directory")
+    try:
+        with atomic_write(out) as tmp:
+            tmp.write_text(text)
+    except OSError as err:
+        raise TaxposeError(out, f"cannot write: {err.strerror or err}") from None
+
+
+def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str | None = None, between: int = 4) -> None:
+    """Two-view PNG: anchor red, action at start blue, at goal green, ``between`` poses grey, and
+    the centroid's track; with no path (a failed plan), start and goal only."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from taxpose_cli.errors import TaxposeError, atomic_write
+    from taxpose_cli.render import COLORS, VIEWS, _cube_limits, _draw_view, _subsample
+
+    act = _subsample(np.asarray(action, dtype=np.float64), 1024)  # (<=1024, 3)
+    move = lambda T: act @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]  # noqa: E731
+    layers = [(_subsample(np.asarray(anchor, dtype=np.float64)), "anchor", dict(s=4, color=COLORS["anchor"]))]
+    picks = np.linspace(0, len(poses) - 1, between + 2).round().astype(int)[1:-1] if len(poses) > 2 else []
+    for n, k in enumerate(dict.fromkeys(int(i) for i in picks)):
+        layers.append((move(poses[k]), "action (along the path)" if n == 0 else None,
+                       dict(s=2, color=COLORS["gt"], alpha=0.5)))
+    layers += [(act, "action (start)", dict(s=4, color=COLORS["start"])),
+               (move(T_goal), "action (goal)", dict(s=4, color=COLORS["pred"]))]
+    track = np.array([move(T).mean(axis=0) for T in poses]) if poses else None  # (P, 3)
+    centre, half = _cube_limits([pts for pts, _, _ in layers])
+    fig = Figure(figsize=(10.0, 5.2), dpi=100)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.08, top=0.9, wspace=0.05)
+    for i, (elev, azim, label) in enumerate(VIEWS):
+        ax = fig.add_subplot(1, len(VIEWS), i + 1, projection="3d")
+        _draw_view(ax, layers, centre, half, elev, azim, label)
+        if track is not None:
+            ax.plot(track[:, 0], track[:, 1], track[:, 2], color=COLORS["gt"], linewidth=1.0, label="centroid path")
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    keep = [(h, l) for h, l in zip(handles, labels) if l and not l.startswith("_")]
+    fig.legend([h for h, _ in keep], [l for _, l in keep], loc="lower center", ncol=len(keep), fontsize=8,
+               markerscale=3, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    try:
+        with atomic_write(path) as tmp:
+            fig.savefig(tmp, format="png")
+    except OSError as err:
+        raise TaxposeError(path, f"cannot write image: {err.strerror or err}") from None
