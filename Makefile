@@ -13,7 +13,7 @@ SET ?=
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0) and test tools"
 	@echo "make test                            run the test suite (~1 min on 2 cores)"
-	@echo "make bench                           time a training step and a prediction (fp32, bf16)"
+	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16)"
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
 
@@ -24,7 +24,9 @@ install:
 test:
 	$(PYTHON) -m pytest -q
 
+# planning speed first, so the last line is the model's `bench: train_step_s=... infer_ms=... peak_rss_mb=...`
 bench:
+	$(PYTHON) -m taxpose_cli.bench_plan
 	$(PYTHON) -m taxpose_cli.bench
 
 # Pipeline targets: files are targets, so `make` redoes only what is out of date.
