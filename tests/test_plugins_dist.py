@@ -81,7 +81,8 @@ def test_two_process_torchrun_training(tmp_path, tiny_dataset):
     assert proc.stdout.count("done:") + proc.stderr.count("done:") == 1  # only rank 0 reports
 
 
-def test_plugin_hooks_become_commands_only_when_offered():
+def test_plugin_hooks_become_commands_only_when_offered(monkeypatch):
+    monkeypatch.setattr(plugins.metadata, "entry_points", lambda group: [])  # only plugins registered here
     calls = []
 
     def generate(n: int = typer.Option(1, "-n", help="how many")):

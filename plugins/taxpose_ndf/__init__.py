@@ -1,0 +1,53 @@
+"""The NDF task plugin: grasp and place a mug, a bowl or a bottle in PyBullet (TAX-Pose App. F.1).
+
+Tasks ``ndf.<object>_grasp`` (action: the Panda's gripper, anchor: the object) and ``ndf.<object>_place``
+(action: the object, anchor: the rack for a mug, the slab for a bowl or bottle). Hooks: ``generate``
+(``taxpose data generate ndf``) and ``eval`` (``taxpose eval ndf``). The benchmark's facts are in
+``../shared/notes/ndf-protocol.md``; modules: shapes/objects (procedural meshes, ShapeNet layout), scene and
+robot (PyBullet), checks (grasp and place tests), demos/generate (datasets), evaluate (the benchmark).
+
+Importing this package is cheap: PyBullet, trimesh and torch load only when a hook runs.
+"""
+
+from __future__ import annotations
+
+from taxpose_cli.plugins import Task, TaskPlugin
+from taxpose_ndf.commands import evaluate, generate
+
+__version__ = "0.1.0"
+OBJECTS = ("mug", "bowl", "bottle")
+ANCHORS = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
+
+
+def _defaults(phase: str) -> dict:
+    """The authors' NDF training recipe (../shared/notes/reference-model.md): 1024 points, Adam 1e-4, batch 8,
+    action rotated up to 180° about any axis, anchor yaw only, translations up to 0.5 m, occlusion of the
+    object's cloud (the action for place, the anchor for grasp); importance weights softmax(sigmoid/0.1)
+    for grasp, L1-normalised sigmoid for place."""
+    d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
+         "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
+         "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
+    if phase == "grasp":
+        d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
+    else:
+        d.update({"model.weights": "l1_sigmoid", "sample.occlude_action": True})
+    return d
+
+
+def _tasks() -> list[Task]:
+    tasks = []
+    for obj in OBJECTS:
+        tasks.append(Task(f"ndf.{obj}_grasp", f"grasp a {obj} (the open gripper around its "
+                          f"{'side' if obj == 'bottle' else 'rim'})", "gripper", obj, _defaults("grasp")))
+        where = "hang a mug on the rack's peg" if obj == "mug" else f"stand a {obj} on the slab"
+        tasks.append(Task(f"ndf.{obj}_place", where, obj, ANCHORS[obj], _defaults("place")))
+    return tasks
+
+
+plugin = TaskPlugin(
+    name="ndf",
+    version=__version__,
+    description="NDF benchmark (PyBullet): mug hanging, bowl and bottle placing, with grasps; procedural objects",
+    tasks=_tasks(),
+    hooks={"generate": generate, "eval": evaluate},
+)

@@ -1,0 +1,160 @@
+"""What a trial and a demo share: the start-pose sampling and the physics checks of grasp and place.
+
+Protocol (``../shared/notes/ndf-protocol.md``): grasp = pre-grasp 0.10 m back along the approach axis, move
+in, close with velocity control and force 50, success if a finger is within 2 mm of the object after 0.8 s;
+a lift test (0.15 m up, the object must follow) is the stricter second figure. Place = teleport (object-table
+collisions off), 480 steps, success if the object touches the rack or slab; the penetration at the moment of
+teleport is recorded; the strict figure asks that a mug still hangs on the peg, a bowl or bottle stands
+upright on the slab.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from taxpose_ndf.scene import (DROP_Z, PEG_BASE, PEG_DIR, PEG_LENGTH, PEG_RADIUS, POST_RADIUS, SLAB_TOP, pose)
+
+START = {  # x range, y range, scale range
+    "mug": ((0.475, 0.5), (-0.275, 0.0), (0.175, 0.35)),
+    "bowl": ((0.35, 0.475), (-0.05, 0.15), (0.15, 0.325)),
+    "bottle": ((0.225, 0.325), (-0.05, 0.15), (0.2, 0.35)),
+}
+SETTLE_STEPS, PLACE_STEPS, PRE_GRASP, LIFT = 360, 480, 0.10, 0.15
+APPROACH_STEPS, LIFT_STEPS = 120, 240
+PENETRATES = 0.01  # a failed place that started this deep in the anchor is counted as "penetrates"
+
+
+def euler_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
+
+
+def rot_z(a: float) -> np.ndarray:
+    return euler_xyz(0.0, 0.0, a)
+
+
+@dataclass
+class Start:
+    """A sampled start: scale and the object's upright-frame pose (held in mid-air when ``held``)."""
+
+    scale: float
+    T: np.ndarray
+    held: bool
+
+
+def sample_start(category: str, mode: str, rng: np.random.Generator) -> Start:
+    """Upright: a random yaw, dropped from z = 1.15 (then settled). Arbitrary: roll, pitch, yaw in
+    ±60° (bowl, bottle: yaw 0) then a random world yaw, held at z = 1.15."""
+    (x0, x1), (y0, y1), (s0, s1) = START[category]
+    x, y, s = rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(s0, s1)
+    if mode == "upright":
+        R = rot_z(rng.uniform(-np.pi, np.pi))
+    else:
+        roll, pitch, yaw = rng.uniform(-np.pi / 3, np.pi / 3, 3)
+        if category != "mug":
+            yaw = 0.0
+        R = rot_z(rng.uniform(-np.pi, np.pi)) @ euler_xyz(roll, pitch, yaw)
+    return Start(float(s), pose(R, [x, y, DROP_Z]), mode != "upright")
+
+
+def start_object(scene, asset, start: Start) -> int | None:
+    """Add the object at ``start``; settle it (upright) or hold it with a fixed constraint (returned)."""
+    p = scene.p
+    scene.add_object(asset, start.scale, start.T)
+    if not start.held:
+        scene.step(SETTLE_STEPS)
+        return None
+    pos, quat = p.getBasePositionAndOrientation(scene.object, physicsClientId=scene.cid)
+    cid = p.createConstraint(scene.object, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                             childFrameOrientation=quat, physicsClientId=scene.cid)
+    p.changeConstraint(cid, maxForce=1000.0, physicsClientId=scene.cid)
+    return cid
+
+
+@dataclass
+class GraspResult:
+    grasp: bool  # a finger pad within 2 mm after closing (the protocol's figure)
+    lift: bool  # still held and raised after a 0.15 m lift
+    ik_error: float  # hand pose error at the pre-grasp (m + 0.1 rad)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def run_grasp(scene, T_hand: np.ndarray, constraint: int | None = None) -> GraspResult:
+    """Pre-grasp, approach, close, check; then release the hold, lift and check again."""
+    robot, p = scene.robot, scene.p
+    T_pre = T_hand.copy()
+    T_pre[:3, 3] -= PRE_GRASP * T_hand[:3, 2]
+    err = robot.teleport(T_pre)
+    robot.move_to(T_hand, APPROACH_STEPS, scene)
+    robot.close(scene)
+    grasp = robot.pads_near(scene.object, 0.002)
+    if constraint is not None:
+        p.removeConstraint(constraint, physicsClientId=scene.cid)
+    z0 = scene.object_pose()[2, 3]
+    T_up = robot.hand_pose()
+    T_up[2, 3] += LIFT
+    robot.move_to(T_up, LIFT_STEPS, scene)
+    lifted = scene.object_pose()[2, 3] - z0 > 0.5 * LIFT
+    return GraspResult(bool(grasp), bool(grasp and lifted and robot.pads_near(scene.object, 0.002)), float(err))
+
+
+@dataclass
+class PlaceResult:
+    place: bool  # touches the rack or slab after 480 steps (the protocol's figure)
+    strict: bool  # mug: hangs on the peg; bowl, bottle: upright on the slab, off the table and floor
+    penetration: float  # deepest penetration into the anchor at the teleport (m)
+    touched: bool  # touched the anchor at some moment
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def kind(self) -> str:
+        """success, penetrates (a failure starting inside the anchor), falls (touched, then fell off),
+        misses (never touched it: for a mug, the handle missed the peg)."""
+        if self.place:
+            return "success"
+        if self.penetration >= PENETRATES:
+            return "penetrates"
+        return "falls" if self.touched else "misses"
+
+
+def run_place(scene, T_world: np.ndarray, category: str) -> PlaceResult:
+    """Teleport the (free) object to ``T_world`` with the robot parked, simulate, check."""
+    p = scene.p
+    scene.robot.park()
+    p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 0, physicsClientId=scene.cid)
+    for link in range(p.getNumJoints(scene.robot.body, physicsClientId=scene.cid)):
+        p.setCollisionFilterPair(scene.object, scene.robot.body, -1, link, 0, physicsClientId=scene.cid)
+    scene.set_object_pose(T_world)
+    p.performCollisionDetection(physicsClientId=scene.cid)
+    depth = scene.penetration()
+    touched = False
+    for k in range(PLACE_STEPS // 20):
+        scene.step(20)
+        touched = touched or bool(scene.touching_anchor(0.001))
+    place = bool(scene.touching_anchor(0.001))
+    return PlaceResult(place, place and strict_place(scene, category), float(depth), touched or place)
+
+
+def on_peg(q: np.ndarray, tol: float = 0.002) -> bool:
+    """Whether a world point lies on the exposed peg's surface."""
+    v = np.asarray(q) - PEG_BASE
+    along = v @ PEG_DIR
+    radial = np.linalg.norm(v - along * PEG_DIR)
+    return POST_RADIUS < along <= PEG_LENGTH + tol and abs(radial - PEG_RADIUS) < tol
+
+
+def strict_place(scene, category: str) -> bool:
+    contacts = scene.touching_anchor(0.002)
+    if category == "mug":
+        return any(on_peg(c[6]) for c in contacts)
+    T = scene.object_pose()
+    upright = T[2, 2] > np.cos(np.radians(20))
+    on_top = any(c[6][2] > SLAB_TOP - 0.003 for c in contacts)
+    off_table = not scene.touching(scene.table, -1, 0.002) and not scene.touching(scene.plane, -1, 0.002)
+    return bool(upright and on_top and off_table)

@@ -1,0 +1,131 @@
+"""The plugin's hooks as Typer commands: ``taxpose data generate ndf`` and ``taxpose eval ndf``.
+
+Only typer is imported here; PyBullet, trimesh and torch load when a command runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+DEFAULT_MODELS = Path("data/models")
+
+
+def generate(
+    object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
+    phase: str = typer.Option(..., "--phase", help="grasp (gripper around the object) or place (on the rack/slab)."),
+    n: int = typer.Option(10, "-n", "--num-demos", help="Demos in the whole dataset (all shards)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="HDF5 file [data/ndf/<object>_<phase>.h5]."),
+    split: str = typer.Option("train", "--split", help="Object instances: train or test (disjoint)."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed; each demo stores its own seed."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (results do not depend on it)."),
+    shard: str = typer.Option("0/1", "--shard", help="I/N: make only demos i with i % N == I."),
+    objects: Optional[Path] = typer.Option(None, "--objects", help="Folder of <id>/models/model_normalized.obj "
+                                           "(e.g. ShapeNet) instead of the procedural objects."),
+    width: int = typer.Option(640, "--width", help="Camera image width."),
+    height: int = typer.Option(480, "--height", help="Camera image height."),
+    restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming <out>.partial."),
+):
+    """Make demonstrations of an NDF task in PyBullet, each checked by the evaluation's physics test.
+
+    Clouds (4 depth cameras, 1024 points each) are in world frame in the task pose (cross-pose = identity).
+    A killed run resumes where it stopped. Examples:
+      taxpose data generate ndf --object mug --phase place -n 10 -o data/ndf/mug_place.h5
+      taxpose data generate ndf --object mug --phase grasp -n 10 --workers 2
+    """
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from taxpose_ndf.generate import generate_dataset
+
+    out = out or Path(f"data/ndf/{object}_{phase}{'' if split == 'train' else '_' + split}.h5")
+    console = Console(stderr=True)
+    with Progress(TextColumn(f"ndf.{object}_{phase}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[attempts]}"), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task("demos", total=None, attempts="")
+
+        def progress(done: int, total: int, attempts: int) -> None:
+            bar.update(task, completed=done, total=total, attempts=f"{attempts} tries" if attempts else "")
+
+        summary = generate_dataset(object, phase, n, out, split=split, seed=seed, workers=workers, shard=shard,
+                                   objects=objects, width=width, height=height, resume=not restart,
+                                   progress=progress)
+    console.print(f"wrote {summary['path']}: {summary['demos']} demos ({summary['made']} made, "
+                  f"{summary['attempts']} tries, {summary['seconds_per_demo']:.1f} s per demo)")
+
+
+def evaluate(
+    object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
+    pose: str = typer.Option("upright", "--pose", help="upright (on the table) or arbitrary (held mid-air)."),
+    trials: int = typer.Option(100, "--trials", help="Trials (each a random test instance)."),
+    seed: int = typer.Option(0, "--seed", help="Seed; trial i is the same for the same seed."),
+    grasp_model: Optional[Path] = typer.Option(None, "--grasp-model", help="[data/models/ndf_<object>_grasp.pt]"),
+    place_model: Optional[Path] = typer.Option(None, "--place-model", help="[data/models/ndf_<object>_place.pt]"),
+    out: Path = typer.Option(Path("results.json"), "-o", "--out", help="Results JSON."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (results do not depend on it)."),
+    render: Optional[Path] = typer.Option(None, "--render", help="Folder for a PNG of each trial's predictions."),
+    objects: Optional[Path] = typer.Option(None, "--objects", help="Folder of <id>/models/model_normalized.obj."),
+    width: int = typer.Option(640, "--width", help="Camera image width."),
+    height: int = typer.Option(480, "--height", help="Camera image height."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+):
+    """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall).
+
+    Grasp: the predicted hand pose, pre-grasp 0.10 m back, approach, close; success if a finger pad is within
+    2 mm of the object (a lift test is the stricter second figure). Place: the object teleported to the
+    predicted pose; success if it touches the rack/slab after 2 s. Examples:
+      taxpose eval ndf --object mug --pose upright --trials 100 -o results.json
+      taxpose eval ndf --object bowl --pose arbitrary --grasp-model g.pt --place-model p.pt --workers 2
+    """
+    import json
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from taxpose_cli.errors import TaxposeError, atomic_write
+    from taxpose_ndf.evaluate import load_predictor, run_eval
+    from taxpose_ndf.objects import ObjectLibrary
+
+    if pose not in ("upright", "arbitrary"):
+        raise TaxposeError("--pose", f"{pose!r}; expected upright or arbitrary")
+    if trials < 1 or workers < 1:
+        raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
+    ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
+    grasp_model = grasp_model or DEFAULT_MODELS / f"ndf_{object}_grasp.pt"
+    place_model = place_model or DEFAULT_MODELS / f"ndf_{object}_place.pt"
+    info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed).model_info
+            for k, path in (("grasp", grasp_model), ("place", place_model))}
+    settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),
+                "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
+                "objects": str(objects) if objects else None, "width": width, "height": height,
+                "device": device, "precision": precision, "model_info": info}
+    if render:
+        render.mkdir(parents=True, exist_ok=True)
+    console = Console(stderr=True)
+    with Progress(TextColumn(f"ndf.{object} {pose}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console) as bar:
+        task = bar.add_task("trials", total=trials)
+        results = run_eval(settings, lambda done, total: bar.update(task, completed=done))
+    with atomic_write(out) as tmp:
+        tmp.write_text(json.dumps(results, indent=1) + "\n")
+    _table(Console(), results)
+    console.print(f"wrote {out}")
+
+
+def _table(console, r: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{r['task']} ({r['pose']}, {r['trials']} trials, seed {r['seed']})")
+    for col in ("metric", "value"):
+        t.add_column(col)
+    for key in ("grasp", "lift", "place", "place_strict", "overall", "overall_lift", "overall_strict"):
+        t.add_row(key, f"{r[key]:.2f}")
+    t.add_row("place@t (m)", "  ".join(f"{k}: {v:.2f}" for k, v in r["place_at"].items()))
+    t.add_row("overall@t (m)", "  ".join(f"{k}: {v:.2f}" for k, v in r["overall_at"].items()))
+    t.add_row("outcomes", ", ".join(f"{k} {v}" for k, v in r["outcomes"].items()))
+    t.add_row("re-drawn trials", str(r["redrawn"]))
+    t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s")
+    console.print(t)

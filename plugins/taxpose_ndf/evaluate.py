@@ -1,0 +1,190 @@
+"""The NDF benchmark: per trial a test instance, its clouds, the grasp model's pose (executed), the place
+model's pose (teleported), and the metrics of ``../shared/notes/ndf-protocol.md``.
+
+Trial ``i`` draws everything from ``default_rng([seed, i, attempt])`` and rebuilds its scene, so a trial is
+the same whatever the number of workers or the trials around it. ``attempt`` > 0 only when the object's
+cloud had fewer than 1024 points (the trial is re-drawn and the re-draw counted).
+Frames: for grasp the action is the gripper (parked at a known hand pose H0) and the anchor the object, so
+the hand goes to T_grasp · H0; for place the action is the object (pose T0) and the hand is out of the way,
+so the object is teleported to T_place · T0.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from taxpose_ndf.checks import run_grasp, run_place, sample_start, start_object
+from taxpose_ndf.demos import ANCHOR
+from taxpose_ndf.scene import CLOUD_POINTS, sample_cloud
+
+THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)
+MAX_REDRAWS = 20
+PLACE_KINDS = ("penetrates", "falls", "misses")
+_state: dict = {}
+
+
+def load_predictor(path: Path, task: str, device: str = "auto", precision: str = "auto", seed: int = 0):
+    """A :class:`taxpose_cli.commands.predict.Predictor` for ``task``; any other task is refused."""
+    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.errors import TaxposeError
+
+    pred = Predictor(Path(path), device, precision, seed, task)
+    if pred.model_info["task"] != task:
+        raise TaxposeError(path, f"checkpoint is for task {pred.model_info['task'] or '(none)'!r}, not {task!r}")
+    if pred.cfg.model.num_goals:
+        raise TaxposeError(path, "a goal-conditioned model; the NDF tasks have no goals")
+    return pred
+
+
+def _init(settings: dict) -> None:
+    import torch
+
+    from taxpose_ndf.objects import ObjectLibrary
+    from taxpose_ndf.scene import Scene
+
+    if settings["workers"] > 1:
+        torch.set_num_threads(1)
+    c = settings["object"]
+    _state.clear()
+    _state.update(settings=settings, scene=Scene(ANCHOR[c], settings["width"], settings["height"]),
+                  library=ObjectLibrary(c, settings["objects"]),
+                  grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
+                                       settings["precision"], settings["seed"]),
+                  place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
+                                       settings["precision"], settings["seed"]))
+
+
+def _predict(pred, action: np.ndarray, anchor: np.ndarray) -> np.ndarray | None:
+    T = pred.run(pred.prepare(action, "action cloud"), pred.prepare(anchor, "anchor cloud"), None)
+    return T if np.isfinite(T).all() else None
+
+
+def draw_trial(index: int):
+    """The trial's scene, drawn until the object's cloud has enough points: (rng, record, clouds, hold)."""
+    s, scene, library = _state["settings"], _state["scene"], _state["library"]
+    ids = library.ids("test")
+    for attempt in range(MAX_REDRAWS):
+        rng = np.random.default_rng([s["seed"], index, attempt])
+        instance = ids[rng.integers(len(ids))]
+        start = sample_start(s["object"], s["pose"], rng)
+        scene.reset()
+        hold = start_object(scene, library.get(instance), start)
+        clouds = scene.capture()
+        if len(clouds["object"]) >= CLOUD_POINTS:
+            record = {"trial": index, "attempts": attempt + 1, "instance": instance, "scale": start.scale,
+                      "start": start.T.tolist(), "points": {k: len(v) for k, v in clouds.items()}}
+            return rng, record, clouds, hold
+    from taxpose_cli.errors import TaxposeError
+
+    raise TaxposeError(None, f"trial {index}: the object's cloud had fewer than {CLOUD_POINTS} points in "
+                             f"{MAX_REDRAWS} draws (cameras at {s['width']}x{s['height']})")
+
+
+def run_trial(index: int) -> dict:
+    t0 = time.perf_counter()
+    s, scene = _state["settings"], _state["scene"]
+    rng, rec, clouds, hold = draw_trial(index)
+    obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) for k in ("object", "anchor", "gripper"))
+    T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
+    T_g = _predict(_state["grasp"], gripper, obj)
+    if T_g is None:
+        grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}
+    else:
+        grasp = run_grasp(scene, T_g @ H0, hold).to_dict()
+    if hold is not None and T_g is None:
+        scene.p.removeConstraint(hold, physicsClientId=scene.cid)
+    T_p = _predict(_state["place"], obj, anchor)
+    if T_p is None:
+        place = {"place": False, "strict": False, "penetration": 0.0, "touched": False}
+        kind = "misses"
+    else:
+        result = run_place(scene, T_p @ T_obj, s["object"])
+        place, kind = result.to_dict(), result.kind()
+    if s["render"]:
+        from taxpose_cli.render import render_cross_pose
+
+        folder = Path(s["render"])
+        if T_g is not None:
+            render_cross_pose(folder / f"trial_{index:03d}_grasp.png", obj, gripper,
+                              gripper @ T_g[:3, :3].T + T_g[:3, 3], title=f"trial {index}: grasp")
+        if T_p is not None:
+            render_cross_pose(folder / f"trial_{index:03d}_place.png", anchor, obj,
+                              obj @ T_p[:3, :3].T + T_p[:3, 3], title=f"trial {index}: place")
+    outcome = "success" if grasp["grasp"] and place["place"] else ("no_grasp" if not grasp["grasp"] else kind)
+    rec.update(grasp=grasp["grasp"], lift=grasp["lift"], ik_error=grasp["ik_error"], place=place["place"],
+               place_strict=place["strict"], penetration=place["penetration"], place_kind=kind, outcome=outcome,
+               T_grasp=None if T_g is None else T_g.tolist(), T_place=None if T_p is None else T_p.tolist(),
+               seconds=time.perf_counter() - t0)
+    return rec
+
+
+def summarize(records: list[dict], settings: dict) -> dict:
+    """The metrics: Grasp, Place, Overall (+ lift and strict figures), Place@t / Overall@t, failure counts."""
+    n = len(records)
+    col = lambda k: np.array([bool(r[k]) for r in records])  # noqa: E731
+    g, lift, pl, strict = col("grasp"), col("lift"), col("place"), col("place_strict")
+    pen = np.array([r["penetration"] for r in records])
+    mean = lambda a: float(a.mean()) if n else 0.0  # noqa: E731
+    outcomes = Counter(r["outcome"] for r in records)
+    c = settings["object"]
+    return {
+        "task": f"ndf.{c}", "tasks": {"grasp": f"ndf.{c}_grasp", "place": f"ndf.{c}_place"}, "object": c,
+        "pose": settings["pose"], "trials": n, "seed": settings["seed"],
+        "grasp": mean(g), "place": mean(pl), "overall": mean(g & pl),
+        "lift": mean(lift), "overall_lift": mean(lift & pl),
+        "place_strict": mean(strict), "overall_strict": mean(g & strict),
+        "place_at": {f"{t:.2f}": mean(pl & (pen <= t)) for t in THRESHOLDS},
+        "overall_at": {f"{t:.2f}": mean(g & pl & (pen <= t)) for t in THRESHOLDS},
+        "outcomes": {k: outcomes.get(k, 0) for k in ("success", "no_grasp", *PLACE_KINDS)},
+        "failures": {k: outcomes.get(k, 0) for k in ("no_grasp", *PLACE_KINDS)},
+        "place_outcomes": {k: sum(r["place_kind"] == k for r in records) for k in ("success", *PLACE_KINDS)},
+        "redrawn": int(sum(r["attempts"] - 1 for r in records)),
+        "definitions": {
+            "grasp": "a finger pad within 2 mm of the object 0.8 s after closing (force 50)",
+            "lift": "grasp, and the object rose more than 0.075 m in a 0.15 m lift, still within 2 mm",
+            "place": "the object touches the rack/slab 480 steps after the teleport (table collisions off)",
+            "place_strict": "mug: touching the peg; bowl/bottle: upright on the slab, off the table and floor",
+            "place_at": "place and penetration at the teleport <= t (m)",
+            "outcomes": "one per trial: success (grasp and place), no_grasp, or the place failure: penetrates "
+                        "(began >= 1 cm inside the anchor), falls (touched it, then fell), misses (never touched "
+                        "it: for a mug, the handle missed the peg)",
+            "redrawn": "trials re-drawn because the object's cloud had fewer than 1024 points",
+        },
+    }
+
+
+def run_eval(settings: dict, progress=None) -> dict:
+    """Run ``settings["trials"]`` trials (in worker processes when ``workers`` > 1) and summarize them."""
+    t0 = time.perf_counter()
+    n, workers = settings["trials"], settings["workers"]
+    if workers == 1 or n == 1:
+        _init(settings)
+        try:
+            records = []
+            for i in range(n):
+                records.append(run_trial(i))
+                if progress:
+                    progress(i + 1, n)
+        finally:
+            _state.pop("scene").close()
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(workers, n), _init, (settings,)) as pool:
+            records = []
+            for rec in pool.imap(run_trial, range(n)):
+                records.append(rec)
+                if progress:
+                    progress(len(records), n)
+    out = summarize(records, settings)
+    elapsed = time.perf_counter() - t0
+    out.update(models=settings.get("model_info", {}),
+               settings={k: (str(v) if isinstance(v, Path) else v) for k, v in settings.items() if k != "model_info"},
+               timing={"seconds": elapsed, "seconds_per_trial": elapsed / max(n, 1),
+                       "trial_seconds_mean": float(np.mean([r["seconds"] for r in records])) if records else 0.0},
+               per_trial=records)
+    return out

@@ -1,0 +1,240 @@
+"""Object instances in ShapeNet's layout: procedural ones (seeded by instance id) or a folder of real meshes.
+
+Layout of one instance, as ShapeNetCore v2 has it::
+
+    <root>/<id>/models/model_normalized.obj   the visual mesh: unit bounding-box diagonal, centred on the
+                                              box centre, y up (ShapeNet's convention)
+    <root>/<id>/models/collision.obj          convex collision pieces, one OBJ object ("o") each, same frame
+    <root>/<id>/models/geometry.json          features the demos need (procedural instances only)
+    <root>/splits.json                        {"train": [ids], "test": [ids]} (optional)
+
+Frames: the *file* frame is y up; the *upright* frame is the file frame rotated by +90° about x
+(``UPRIGHT_R``: file y -> upright z), as the NDF code stands ShapeNet meshes up. geometry.json is in the
+upright frame, in normalised units (multiply by the per-trial scale for metres).
+
+A real mesh without collision.obj gets a V-HACD convex decomposition (PyBullet's ``vhacd``), cached beside it
+or in a temporary folder; this may close a mug's handle hole, which explicit pieces never do.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+GENERATOR_VERSION = 1  # bump when the procedural shapes change (it names the cache folder)
+CATEGORIES = ("mug", "bowl", "bottle")
+SPLITS = {"mug": (102, 12), "bowl": (156, 18), "bottle": (316, 36)}  # train, test instances
+_CODE = {"mug": 1, "bowl": 2, "bottle": 3}
+UPRIGHT_R = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # Rx(+90°): file (y up) -> upright (z up)
+_POINT_KEYS = ("handle_centre", "handle_far")
+_DIRECTION_KEYS = ("handle_normal",)
+
+
+def instance_ids(category: str, split: str) -> list[str]:
+    """The procedural instance ids of a split: train and test are disjoint ranges of one numbering."""
+    n_train, n_test = SPLITS[category]
+    rng = range(n_train) if split == "train" else range(n_train, n_train + n_test)
+    return [f"{category}_{i:04d}" for i in rng]
+
+
+def make_instance(category: str, index: int):
+    """The normalised procedural instance ``index`` of ``category`` (deterministic).
+
+    Returns (vertices, faces, pieces, geometry) in the upright frame, unit bounding-box diagonal, centred.
+    """
+    from taxpose_ndf.shapes import MAKERS
+
+    shape = MAKERS[category](np.random.default_rng([_CODE[category], GENERATOR_VERSION, index]))
+    lo, hi = shape.vertices.min(0), shape.vertices.max(0)
+    c, k = (lo + hi) / 2, 1.0 / np.linalg.norm(hi - lo)
+    g = {}
+    for key, v in shape.geometry.items():
+        if key in _POINT_KEYS:
+            g[key] = ((np.asarray(v) - c) * k).tolist()
+        elif key in _DIRECTION_KEYS:
+            g[key] = list(v)
+        elif isinstance(v, list):
+            g[key] = [x * k for x in v]
+        else:
+            g[key] = v * k
+    g.update(category=category, axis_xy=(-c[:2] * k).tolist(), bottom_z=float(-c[2] * k),
+             top_z=float((hi[2] - c[2]) * k), real_diagonal=float(1 / k))
+    return (shape.vertices - c) * k, shape.faces, [(p - c) * k for p in shape.pieces], g
+
+
+def _obj_text(parts: list[tuple[np.ndarray, np.ndarray]], names: list[str] | None = None) -> str:
+    lines, off = [], 1
+    for i, (v, f) in enumerate(parts):
+        if names:
+            lines.append(f"o {names[i]}")
+        lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in v]
+        lines += [f"f {a + off} {b + off} {c + off}" for a, b, c in f]
+        off += len(v)
+    return "\n".join(lines) + "\n"
+
+
+def write_instance(folder: Path, category: str, index: int) -> Path:
+    """Write instance ``index`` as ``folder/models/*`` (atomically: a temporary folder renamed)."""
+    from scipy.spatial import ConvexHull
+
+    verts, faces, pieces, geometry = make_instance(category, index)
+    to_file = UPRIGHT_R.T  # upright -> file frame
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    models = tmp / "models"
+    models.mkdir()
+    (models / "model_normalized.obj").write_text(_obj_text([(verts @ to_file.T, faces)]))
+    hulls = []
+    for p in pieces:
+        h = ConvexHull(p)
+        hulls.append((p[h.vertices] @ to_file.T, np.searchsorted(h.vertices, h.simplices)))
+    (models / "collision.obj").write_text(_obj_text(hulls, [f"piece{i:03d}" for i in range(len(hulls))]))
+    (models / "geometry.json").write_text(json.dumps({"frame": "upright (z up), normalised units",
+                                                      **geometry}, indent=1))
+    try:
+        os.rename(tmp, folder)
+    except OSError:  # another process wrote it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def write_library(root: str | os.PathLike, category: str, splits=("train", "test")) -> Path:
+    """Write every procedural instance of ``splits`` and ``splits.json`` under ``root``."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    ids = {s: instance_ids(category, s) for s in splits}
+    for s in splits:
+        for i in ids[s]:
+            if not (root / i / "models" / "model_normalized.obj").exists():
+                write_instance(root / i, category, int(i.rsplit("_", 1)[1]))
+    (root / "splits.json").write_text(json.dumps(ids, indent=1))
+    return root
+
+
+def default_root(category: str) -> Path:
+    """Where procedural instances are cached: $TAXPOSE_NDF_OBJECTS or ~/.cache/taxpose/ndf-objects."""
+    base = os.environ.get("TAXPOSE_NDF_OBJECTS") or Path.home() / ".cache" / "taxpose" / "ndf-objects"
+    return Path(base) / f"v{GENERATOR_VERSION}" / category
+
+
+@dataclass
+class Asset:
+    """One instance ready for the scene: file paths, bounds and (when known) geometry, upright frame."""
+
+    id: str
+    category: str
+    visual: Path  # model_normalized.obj (file frame)
+    collision: Path  # convex pieces (file frame)
+    lo: np.ndarray  # (3,) upright-frame bounding box, normalised units
+    hi: np.ndarray
+    geometry: dict | None
+
+
+class ObjectLibrary:
+    """The instances of one category: procedural (``root=None``) or a ShapeNet-layout folder."""
+
+    def __init__(self, category: str, root: str | os.PathLike | None = None):
+        from taxpose_cli.errors import TaxposeError
+
+        if category not in CATEGORIES:
+            raise TaxposeError("--object", f"unknown object {category!r} (known: {', '.join(CATEGORIES)})")
+        self.category = category
+        self.procedural = root is None
+        self.root = default_root(category) if root is None else Path(root)
+        if self.procedural:
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._splits = {s: instance_ids(category, s) for s in ("train", "test")}
+            return
+        if not self.root.is_dir():
+            raise TaxposeError(self.root, "no such folder of objects")
+        found = sorted(p.parent.parent.name for p in self.root.glob("*/models/model_normalized.obj"))
+        if not found:
+            raise TaxposeError(self.root, "no objects in it (expected <id>/models/model_normalized.obj)")
+        splits_file = self.root / "splits.json"
+        if splits_file.exists():
+            try:
+                data = json.loads(splits_file.read_text())
+                self._splits = {s: [i for i in data.get(s, []) if i in found] for s in ("train", "test")}
+            except (json.JSONDecodeError, AttributeError) as err:
+                raise TaxposeError(splits_file, f"not a JSON object of id lists ({err})") from None
+        elif len(found) < 2:
+            warnings.warn(f"{self.root}: one object only: it is used for both train and test", stacklevel=2)
+            self._splits = {"train": found, "test": found}
+        else:  # every ninth instance (sorted ids) is held out for test
+            self._splits = {"train": [i for k, i in enumerate(found) if k % 9 != 8],
+                            "test": [i for k, i in enumerate(found) if k % 9 == 8] or found[-1:]}
+
+    def ids(self, split: str) -> list[str]:
+        """The instance ids of ``split`` (train or test); none is a TaxposeError."""
+        if not self._splits.get(split):
+            from taxpose_cli.errors import TaxposeError
+
+            raise TaxposeError(self.root / "splits.json", f"no {split} objects listed that exist in the folder")
+        return list(self._splits[split])
+
+    def get(self, instance_id: str) -> Asset:
+        models = self.root / instance_id / "models"
+        if self.procedural and not (models / "geometry.json").exists():
+            write_instance(self.root / instance_id, self.category, int(instance_id.rsplit("_", 1)[1]))
+        import trimesh
+
+        visual = models / "model_normalized.obj"
+        mesh = trimesh.load(visual, force="mesh", process=False)
+        pts = np.asarray(mesh.vertices) @ UPRIGHT_R.T
+        geometry = None
+        if (models / "geometry.json").exists():
+            geometry = json.loads((models / "geometry.json").read_text())
+        collision = models / "collision.obj"
+        if not collision.exists():
+            collision = _decompose(visual)
+        return Asset(instance_id, self.category, visual, collision, pts.min(0), pts.max(0), geometry)
+
+
+def _decompose(visual: Path) -> Path:
+    """Convex pieces of a real mesh: V-HACD if PyBullet has it, else the mesh itself (one convex hull)."""
+    import hashlib
+
+    import pybullet as p
+
+    if not hasattr(p, "vhacd"):
+        warnings.warn(f"{visual}: no V-HACD in this PyBullet: colliding with its convex hull", stacklevel=2)
+        return visual
+    key = hashlib.sha1(visual.read_bytes()).hexdigest()[:16]
+    for folder in (visual.parent, Path(tempfile.gettempdir()) / "taxpose-ndf-vhacd"):
+        out = folder / f"collision_vhacd_{key}.obj"
+        if out.exists():
+            return out
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = folder / f".{out.name}.tmp{os.getpid()}.obj"
+            with tempfile.TemporaryDirectory() as logs, _quiet():
+                p.vhacd(str(visual), str(tmp), str(Path(logs) / "vhacd.log"), resolution=200000)
+            os.replace(tmp, out)
+            return out
+        except OSError:
+            continue
+    return visual
+
+
+class _quiet:
+    """Silence the C-level stdout (V-HACD prints its progress there)."""
+
+    def __enter__(self):
+        import sys
+
+        sys.stdout.flush()
+        self.fd = os.dup(1)
+        self.null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self.null, 1)
+
+    def __exit__(self, *exc):
+        os.dup2(self.fd, 1)
+        os.close(self.fd)
+        os.close(self.null)
+        return False

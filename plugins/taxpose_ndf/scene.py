@@ -1,0 +1,229 @@
+"""The NDF scene in PyBullet (DIRECT): table with the rack or the slab as its link 0, the Panda, the 4 cameras.
+
+Constants are those of ``../shared/notes/ndf-protocol.md``. World frame: z up, metres; PyBullet's default step
+of 1/240 s; everything is step-based (no wall-clock bounds), so a scene rebuilt with the same seed replays
+exactly. Object poses are 4x4 transforms of the object's *upright* frame (see :mod:`taxpose_ndf.objects`)
+acting on column vectors, p_world = R p_upright + t.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TABLE_TOP = 0.9625
+TABLE_X, TABLE_Y = (0.05, 0.95), (-0.675, 0.675)
+PLATE_HALF, PLATE_TOP = 0.103 / 2, 0.9715
+POST_XY, POST_RADIUS, POST_TOP = (0.59, 0.27), 0.0229, 1.314
+PEG_RADIUS, PEG_BASE_Z, PEG_DIR = 0.0086, 1.086, np.array([0.0, -np.sin(np.radians(40)), np.cos(np.radians(40))])
+PEG_LENGTH = (1.226 - PEG_BASE_Z) / PEG_DIR[2]  # from the post's axis to the tip at z = 1.226
+PEG_BASE = np.array([POST_XY[0], POST_XY[1], PEG_BASE_Z])
+PEG_TIP = PEG_BASE + PEG_LENGTH * PEG_DIR
+RACK_FRICTION = 0.2
+SLAB_CENTRE, SLAB_SIZE, SLAB_TOP, SLAB_T = (0.3875, -0.41), (0.30, 0.15), TABLE_TOP + 0.10, 0.01
+OBJECT_MASS, OBJECT_FRICTION, OBJECT_DAMPING, DROP_Z = 0.01, 0.5, 5.0, 1.15
+CAM_TARGET, CAM_DISTANCE, CAM_PITCH, CAM_YAWS, CAM_FOV = (0.5, 0.0, 1.1), 0.9, -25.0, (20, 160, 210, 330), 60.0
+NEAR, FAR = 0.01, 10.0
+SOLVER_ITERATIONS = 200
+CLOUD_POINTS = 1024
+
+
+def quat_of(R: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat().tolist()  # x, y, z, w as PyBullet has it
+
+
+def matrix_of(quat) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(quat).as_matrix()
+
+
+def pose(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+class Scene:
+    """One PyBullet client holding one NDF scene; :meth:`reset` rebuilds it from nothing."""
+
+    def __init__(self, anchor: str, width: int = 640, height: int = 480):
+        import pybullet as p
+        import pybullet_data
+
+        if anchor not in ("rack", "slab"):
+            raise ValueError(f"anchor must be rack or slab, got {anchor!r}")
+        self.p, self.anchor, self.width, self.height = p, anchor, width, height
+        self.cid = p.connect(p.DIRECT)
+        self.data = pybullet_data.getDataPath()
+        self.views = [p.computeViewMatrixFromYawPitchRoll(CAM_TARGET, CAM_DISTANCE, yaw, CAM_PITCH, 0, 2)
+                      for yaw in CAM_YAWS]
+        self.proj = p.computeProjectionMatrixFOV(CAM_FOV, width / height, NEAR, FAR)
+        self.reset()
+
+    def close(self) -> None:
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+    # -- building ---------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """A fresh simulation: plane, table (+ rack or slab as link 0), the Panda parked; no object."""
+        from taxpose_ndf.robot import Robot
+
+        p, c = self.p, self.cid
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        # PyBullet's default 50 iterations let the 50 N fingers sink through a 10 g object's wall
+        p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS, physicsClientId=c)
+        self.plane = p.loadURDF(f"{self.data}/plane.urdf", physicsClientId=c)
+        self.table = self._table()
+        self.robot = Robot(p, c, f"{self.data}/franka_panda/panda.urdf")
+        self.object = None
+
+    def _shapes(self, parts, visual: bool):
+        p, c = self.p, self.cid
+        kw = dict(shapeTypes=[s[0] for s in parts], halfExtents=[s[1] for s in parts],
+                  radii=[s[2] for s in parts], lengths=[s[3] for s in parts],
+                  physicsClientId=c)
+        if visual:
+            return p.createVisualShapeArray(**kw, visualFramePositions=[s[4] for s in parts],
+                                            visualFrameOrientations=[s[5] for s in parts],
+                                            rgbaColors=[[0.55, 0.4, 0.25, 1]] * len(parts))
+        return p.createCollisionShapeArray(**kw, collisionFramePositions=[s[4] for s in parts],
+                                           collisionFrameOrientations=[s[5] for s in parts])
+
+    def anchor_parts(self) -> tuple[tuple, list]:
+        """The anchor's primitives relative to its link frame (whose origin is ``origin``, world axes)."""
+        p, I = self.p, [0, 0, 0, 1]
+        if self.anchor == "rack":
+            origin = (POST_XY[0], POST_XY[1], TABLE_TOP)
+            plate_h = PLATE_TOP - TABLE_TOP
+            post_len = POST_TOP - PLATE_TOP
+            peg_centre = PEG_BASE + PEG_DIR * PEG_LENGTH / 2 - np.array(origin)
+            parts = [(p.GEOM_BOX, [PLATE_HALF, PLATE_HALF, plate_h / 2], 0, 0, [0, 0, plate_h / 2], I),
+                     (p.GEOM_CYLINDER, [0, 0, 0], POST_RADIUS, post_len, [0, 0, plate_h + post_len / 2], I),
+                     (p.GEOM_CYLINDER, [0, 0, 0], PEG_RADIUS, PEG_LENGTH, peg_centre.tolist(),
+                      quat_of(_rot_x(np.radians(40))))]
+        else:  # an inverted L: a plate on a thin back wall
+            origin = (SLAB_CENTRE[0], SLAB_CENTRE[1], TABLE_TOP)
+            wall_h = SLAB_TOP - SLAB_T - TABLE_TOP
+            parts = [(p.GEOM_BOX, [SLAB_SIZE[0] / 2, SLAB_SIZE[1] / 2, SLAB_T / 2], 0, 0,
+                      [0, 0, SLAB_TOP - SLAB_T / 2 - TABLE_TOP], I),
+                     (p.GEOM_BOX, [SLAB_SIZE[0] / 2, SLAB_T / 2, wall_h / 2], 0, 0,
+                      [0, -SLAB_SIZE[1] / 2 + SLAB_T / 2, wall_h / 2], I)]
+        return origin, parts
+
+    def _table(self) -> int:
+        p, c = self.p, self.cid
+        half = [(TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2, 0.025]
+        centre = [(TABLE_X[0] + TABLE_X[1]) / 2, 0.0, TABLE_TOP - half[2]]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.8, 0.75, 1], physicsClientId=c)
+        origin, parts = self.anchor_parts()
+        body = p.createMultiBody(0, col, vis, centre, linkMasses=[0],
+                                 linkCollisionShapeIndices=[self._shapes(parts, False)],
+                                 linkVisualShapeIndices=[self._shapes(parts, True)],
+                                 linkPositions=[(np.array(origin) - centre).tolist()],
+                                 linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
+                                 linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
+                                 linkJointTypes=[p.JOINT_FIXED], linkJointAxis=[[0, 0, 0]], physicsClientId=c)
+        p.changeDynamics(body, 0, lateralFriction=RACK_FRICTION if self.anchor == "rack" else 0.5,
+                         physicsClientId=c)
+        return body
+
+    def add_object(self, asset, scale: float, T_world: np.ndarray) -> int:
+        """Add ``asset`` at ``scale`` with its upright frame at ``T_world`` (4x4); returns the body id."""
+        from taxpose_ndf.objects import UPRIGHT_R
+
+        p, c = self.p, self.cid
+        col = p.createCollisionShape(p.GEOM_MESH, fileName=str(asset.collision), meshScale=[scale] * 3,
+                                     physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(asset.visual), meshScale=[scale] * 3,
+                                  rgbaColor=[0.2, 0.45, 0.8, 1], physicsClientId=c)
+        body = p.createMultiBody(OBJECT_MASS, col, vis, T_world[:3, 3].tolist(),
+                                 quat_of(T_world[:3, :3] @ UPRIGHT_R), physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=OBJECT_FRICTION, linearDamping=OBJECT_DAMPING,
+                         angularDamping=OBJECT_DAMPING, physicsClientId=c)
+        self.object = body
+        return body
+
+    def object_pose(self) -> np.ndarray:
+        from taxpose_ndf.objects import UPRIGHT_R
+
+        pos, quat = self.p.getBasePositionAndOrientation(self.object, physicsClientId=self.cid)
+        return pose(matrix_of(quat) @ UPRIGHT_R.T, pos)
+
+    def set_object_pose(self, T_world: np.ndarray) -> None:
+        from taxpose_ndf.objects import UPRIGHT_R
+
+        self.p.resetBasePositionAndOrientation(self.object, T_world[:3, 3].tolist(),
+                                               quat_of(T_world[:3, :3] @ UPRIGHT_R), physicsClientId=self.cid)
+        self.p.resetBaseVelocity(self.object, [0, 0, 0], [0, 0, 0], physicsClientId=self.cid)
+
+    def step(self, n: int) -> None:
+        for _ in range(n):
+            self.p.stepSimulation(physicsClientId=self.cid)
+
+    # -- contacts ---------------------------------------------------------------------------------
+    def touching_anchor(self, margin: float = 0.0) -> list:
+        """Closest points between the object and the anchor link within ``margin`` (contacts)."""
+        return self.p.getClosestPoints(self.object, self.table, margin, linkIndexA=-1, linkIndexB=0,
+                                       physicsClientId=self.cid)
+
+    def penetration(self) -> float:
+        """The deepest penetration of the object into the anchor, now (metres, >= 0)."""
+        pts = self.touching_anchor(0.0)
+        return max([0.0] + [-q[8] for q in pts])
+
+    def touching(self, body: int, link: int = -1, margin: float = 0.0) -> bool:
+        return bool(self.p.getClosestPoints(self.object, body, margin, linkIndexA=-1, linkIndexB=link,
+                                            physicsClientId=self.cid))
+
+    # -- cameras ----------------------------------------------------------------------------------
+    def capture(self) -> dict[str, np.ndarray]:
+        """Segmented world-frame points of the 4 cameras: {"object", "anchor", "gripper"} -> (K, 3)."""
+        p = self.p
+        inv = [np.linalg.inv(np.array(self.proj).reshape(4, 4).T @ np.array(v).reshape(4, 4).T)
+               for v in self.views]
+        W, H = self.width, self.height
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        ndc_xy = np.stack([(2 * u + 1) / W - 1, 1 - (2 * v + 1) / H], -1).reshape(-1, 2)
+        out = {"object": [], "anchor": [], "gripper": []}
+        for view, M in zip(self.views, inv):
+            _, _, _, depth, seg = p.getCameraImage(W, H, view, self.proj, renderer=p.ER_TINY_RENDERER,
+                                                   flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+                                                   physicsClientId=self.cid)
+            depth, seg = np.asarray(depth).reshape(-1), np.asarray(seg).reshape(-1)
+            ok = (seg >= 0) & (depth < 1.0)
+            body, link = seg & ((1 << 24) - 1), (seg >> 24) - 1
+            clip = np.c_[ndc_xy, 2 * depth - 1, np.ones_like(depth)]
+            world = clip @ M.T
+            world = world[:, :3] / world[:, 3:]
+            masks = {"object": ok & (body == (self.object if self.object is not None else -2)),
+                     "anchor": ok & (body == self.table) & (link == 0),
+                     "gripper": ok & (body == self.robot.body) & np.isin(link, self.robot.GRIPPER_LINKS)}
+            for k, m in masks.items():
+                out[k].append(world[m])
+        return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def sample_cloud(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Farthest-point sample ``n`` points (float32); large clouds are first thinned at random to 8 n."""
+    from taxpose_cli.sampling import farthest_point_sample
+
+    if len(points) > 8 * n:
+        points = points[np.sort(rng.choice(len(points), 8 * n, replace=False))]
+    return farthest_point_sample([points], n, rng)[0]
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])

@@ -1,0 +1,145 @@
+"""NDF plugin: the scene, demos that pass (and perturbed ones that fail) the physics checks, the generate hook."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+import taxpose_ndf
+from taxpose_cli.cli import _Group
+from taxpose_cli.dataset import Dataset, partial_path
+from taxpose_ndf.checks import run_place
+from taxpose_ndf.demos import demo_seed, make_demo, place_target
+from taxpose_ndf.objects import ObjectLibrary
+from taxpose_ndf.scene import CLOUD_POINTS, Scene
+
+W, H = 320, 240  # small cameras: fast tests
+
+
+@pytest.fixture(autouse=True)
+def _objects_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+
+
+@pytest.fixture(scope="module")
+def rack_scene():
+    scene = Scene("rack", W, H)
+    yield scene
+    scene.close()
+
+
+def _app() -> typer.Typer:
+    app = typer.Typer(cls=_Group)  # the CLI's group: a TaxposeError becomes one line and exit code 2
+    app.command("generate")(taxpose_ndf.plugin.hooks["generate"])
+    app.command("eval")(taxpose_ndf.plugin.hooks["eval"])
+    app.callback()(lambda: None)
+    return app
+
+
+def test_the_clouds_are_segmented_in_world_frame(rack_scene):
+    from taxpose_ndf.checks import sample_start, start_object
+
+    lib = ObjectLibrary("mug")
+    start = sample_start("mug", "upright", np.random.default_rng(0))
+    rack_scene.reset()
+    start_object(rack_scene, lib.get(lib.ids("test")[0]), start)
+    clouds = rack_scene.capture()
+    assert min(len(c) for c in clouds.values()) > CLOUD_POINTS
+    x, y = start.T[:2, 3]
+    assert np.linalg.norm(clouds["object"][:, :2].mean(0) - [x, y]) < 0.08  # the mug where it was put
+    assert clouds["object"][:, 2].min() > 0.955  # on the table, not in it
+    assert np.linalg.norm(clouds["anchor"][:, :2].mean(0) - [0.59, 0.27]) < 0.08  # the rack
+    H0 = rack_scene.robot.hand_pose()
+    assert np.linalg.norm(clouds["gripper"].mean(0) - (H0[:3, 3] + 0.05 * H0[:3, 2])) < 0.06
+
+
+def test_a_place_demo_passes_the_physics_check_and_a_perturbed_one_fails(rack_scene):
+    lib = ObjectLibrary("mug")
+    asset = lib.get(lib.ids("train")[5])
+    T = place_target(asset, asset.geometry, 0.28, np.random.default_rng(0))
+    rack_scene.reset()
+    rack_scene.add_object(asset, 0.28, T)
+    good = run_place(rack_scene, T, "mug")
+    assert good.place and good.strict and good.penetration < 1e-3
+    up = T[:3, :3] @ np.array([1.0, 0, 0])  # the handle's direction: perpendicular to the peg, upward
+    moved = T.copy()
+    moved[:3, 3] -= 0.05 * up  # 5 cm off the peg: the peg is no longer through the handle
+    rack_scene.reset()
+    rack_scene.add_object(asset, 0.28, moved)
+    bad = run_place(rack_scene, moved, "mug")
+    assert not bad.place and not bad.strict and bad.kind() == "misses"
+
+
+def test_a_demo_is_remade_alone_from_its_seed(rack_scene):
+    lib = ObjectLibrary("mug")
+    seed = demo_seed(0, 0, 0)
+    first, why = make_demo(rack_scene, lib, "place", seed)
+    again, _ = make_demo(rack_scene, lib, "place", seed)
+    assert first is not None, why
+    np.testing.assert_array_equal(first.action_points, again.action_points)
+    np.testing.assert_array_equal(first.anchor_points, again.anchor_points)
+    assert first.seed == seed and first.anchor_id == "rack" and first.action_points.shape == (CLOUD_POINTS, 3)
+
+
+def test_a_grasp_demo_has_the_open_gripper_around_the_rim(rack_scene):
+    lib = ObjectLibrary("mug")
+    for attempt in range(5):
+        demo, why = make_demo(rack_scene, lib, "grasp", demo_seed(1, 0, attempt))
+        if demo is not None:
+            break
+    assert demo is not None, why
+    assert demo.action_id == "panda_gripper" and demo.anchor_id.startswith("mug_")
+    # the fingers reach below the rim: the gripper's lowest points are below the mug's highest
+    assert demo.action_points[:, 2].min() < demo.anchor_points[:, 2].max()
+
+
+def test_generate_writes_resumes_and_keeps_finished_demos(tmp_path, monkeypatch):
+    import taxpose_ndf.generate as gen
+
+    out = tmp_path / "mug_place.h5"
+    args = ["generate", "--object", "mug", "--phase", "place", "-n", "3", "-o", str(out),
+            "--width", str(W), "--height", str(H), "--seed", "3"]
+    calls = {"n": 0}
+    real = gen.make_demo
+
+    def dies_on_the_third(*a, **k):
+        calls["n"] += 1
+        demo, why = real(*a, **k)
+        if demo is not None and calls["n"] >= 3 and "killed" not in calls:
+            calls["killed"] = True
+            raise KeyboardInterrupt  # as if the run were killed during the third demo
+        return demo, why
+
+    monkeypatch.setattr(gen, "make_demo", dies_on_the_third)
+    result = CliRunner().invoke(_app(), args)
+    assert result.exit_code != 0 and partial_path(out).exists() and not out.exists()
+    monkeypatch.setattr(gen, "make_demo", real)
+    result = CliRunner().invoke(_app(), args)
+    assert result.exit_code == 0, result.output
+    assert "1 made" in result.output
+    ds = Dataset(out)
+    assert ds.info.task == "ndf.mug_place" and len(ds) == 3 and ds.info.generator["n"] == 3
+    assert all(d.transform is None for d in ds)  # stored in the task pose: the cross-pose is the identity
+    # each demo is remade alone from its stored seed
+    scene = Scene("rack", W, H)
+    try:
+        again, _ = make_demo(scene, ObjectLibrary("mug"), "place", ds[2].seed)
+    finally:
+        scene.close()
+    np.testing.assert_allclose(again.action_points, ds[2].action_points)
+
+
+def test_generate_refuses_bad_input(tmp_path):
+    runner = CliRunner()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    base = ["generate", "--object", "mug", "--phase", "place", "-n", "1", "-o", str(tmp_path / "x.h5")]
+    for extra, message in ((["--objects", str(empty)], "no objects"), (["--shard", "2/2"], "--shard"),
+                           (["--phase", "hang"], "--phase")):
+        result = runner.invoke(_app(), base + extra)
+        assert result.exit_code == 2, (extra, result.output)
+        assert message in result.output
+    result = runner.invoke(_app(), ["generate", "--object", "teapot", "--phase", "place", "-o", str(tmp_path / "y.h5")])
+    assert result.exit_code == 2 and "unknown object" in result.output

@@ -1,0 +1,171 @@
+"""NDF plugin: the evaluation hook, its seeding, its bookkeeping, its frames (with oracle poses), bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+import taxpose_ndf
+import taxpose_ndf.evaluate as E
+from taxpose_cli.checkpoint import save_checkpoint
+from taxpose_cli.cli import _Group
+from taxpose_cli.config import Config, apply_overrides
+from taxpose_cli.model.taxpose import TAXPose
+
+TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
+SMALL = ["--width", "320", "--height", "240"]
+
+
+@pytest.fixture(autouse=True)
+def _objects_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """Untrained tiny checkpoints for the mug tasks (and one of another task)."""
+    folder = tmp_path_factory.mktemp("models")
+    cfg = apply_overrides(Config(), TINY)
+    torch.manual_seed(0)
+    state = TAXPose(cfg.model).state_dict()
+    paths = {}
+    for task in ("ndf.mug_grasp", "ndf.mug_place", "ndf.bowl_place"):
+        paths[task] = save_checkpoint(folder / f"{task}.pt", {"task": task, "goal_names": [],
+                                                              "config": cfg.to_dict(), "model": state, "step": 0})
+    return paths
+
+
+def _app() -> typer.Typer:
+    app = typer.Typer(cls=_Group)
+    app.command("eval")(taxpose_ndf.plugin.hooks["eval"])
+    app.callback()(lambda: None)
+    return app
+
+
+def _settings(models, trials=1, pose="upright"):
+    return {"object": "mug", "pose": pose, "trials": trials, "seed": 7, "grasp_model": str(models["ndf.mug_grasp"]),
+            "place_model": str(models["ndf.mug_place"]), "workers": 1, "render": None, "objects": None,
+            "width": 320, "height": 240, "device": "cpu", "precision": "fp32"}
+
+
+def test_one_trial_through_the_eval_hook(models, tmp_path):
+    out = tmp_path / "results.json"
+    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--seed", "3",
+                                         "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
+                                         str(models["ndf.mug_place"]), "-o", str(out), "--device", "cpu",
+                                         "--precision", "fp32", "--render", str(tmp_path / "png"), *SMALL])
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    for key in ("task", "pose", "trials", "grasp", "place", "overall", "lift", "place_at", "overall_at",
+                "failures", "outcomes", "redrawn", "models", "per_trial", "timing"):
+        assert key in r, key
+    assert r["task"] == "ndf.mug" and r["pose"] == "upright" and r["trials"] == 1 == len(r["per_trial"])
+    assert sum(r["outcomes"].values()) == r["trials"]
+    assert sum(r["failures"].values()) + r["outcomes"]["success"] == r["trials"]
+    assert sum(r["place_outcomes"].values()) == r["trials"]
+    assert r["overall"] <= min(r["grasp"], r["place"]) and r["lift"] <= r["grasp"]
+    assert list(r["place_at"]) == ["0.00", "0.01", "0.02", "0.03", "0.04", "0.05"]
+    at = list(r["place_at"].values())
+    assert all(a <= b <= r["place"] for a, b in zip(at, at[1:]))
+    assert r["models"]["grasp"]["task"] == "ndf.mug_grasp"
+    assert (tmp_path / "png" / "trial_000_place.png").exists()
+    assert "overall" in result.output  # the Rich table
+
+
+def test_the_same_seed_gives_the_same_trial(models):
+    E._init(_settings(models, pose="arbitrary"))
+    try:
+        first, second = E.run_trial(4), E.run_trial(4)
+        other = E.run_trial(5)
+    finally:
+        E._state.pop("scene").close()
+    for rec in (first, second, other):
+        rec.pop("seconds")
+    assert first == second
+    assert first["start"] != other["start"]
+
+
+def test_oracle_poses_succeed_so_the_frames_are_right(models, monkeypatch):
+    """With the demos' own target poses as 'predictions', grasp and place must succeed."""
+    from taxpose_ndf.demos import grasp_target, place_target
+
+    draw = E.draw_trial
+
+    def draw_and_remember(index):
+        rng, rec, clouds, hold = draw(index)
+        scene, asset = E._state["scene"], E._state["library"].get(rec["instance"])
+        T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
+        E._state["oracle"] = {
+            "grasp": grasp_target(asset, asset.geometry, rec["scale"], T_obj) @ np.linalg.inv(H0),
+            "place": place_target(asset, asset.geometry, rec["scale"], np.random.default_rng(0)) @ np.linalg.inv(T_obj)}
+        return rng, rec, clouds, hold
+
+    monkeypatch.setattr(E, "draw_trial", draw_and_remember)
+    monkeypatch.setattr(E, "_predict", lambda pred, a, b: E._state["oracle"][
+        "grasp" if pred is E._state["grasp"] else "place"])
+    r = E.run_eval(_settings(models, trials=2))
+    assert r["grasp"] == r["lift"] == r["place"] == r["place_strict"] == r["overall"] == 1.0
+    assert r["place_at"]["0.00"] == 1.0
+
+
+@pytest.mark.parametrize("case", ["missing", "other_task", "empty_objects", "bad_pose"])
+def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
+    grasp, place = str(models["ndf.mug_grasp"]), str(models["ndf.mug_place"])
+    extra = []
+    if case == "missing":
+        grasp, message = str(tmp_path / "nope.pt"), "no such checkpoint"
+    elif case == "other_task":
+        place, message = str(models["ndf.bowl_place"]), "not 'ndf.mug_place'"
+    elif case == "empty_objects":
+        (tmp_path / "empty").mkdir()
+        extra, message = ["--objects", str(tmp_path / "empty")], "no objects"
+    else:
+        extra, message = ["--pose", "sideways"], "--pose"
+    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--grasp-model", grasp,
+                                         "--place-model", place, "-o", str(tmp_path / "r.json"), *extra, *SMALL])
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_the_default_models_are_looked_for_in_data_models(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(_app(), ["eval", "--object", "bottle", "--trials", "1", *SMALL])
+    assert result.exit_code == 2
+    assert "data/models/ndf_bottle_grasp.pt: no such checkpoint" in result.output
+
+
+def test_generate_train_eval_end_to_end(models, tmp_path):
+    """Demos from the generate hook train with the core's `taxpose train` (the plugin's defaults) for 2 steps,
+    and the trained model evaluates."""
+    from taxpose_cli.cli import app as taxpose_app
+    from taxpose_cli.plugins import register, unregister
+
+    data = tmp_path / "mug_place.h5"
+    gen = typer.Typer(cls=_Group)
+    gen.command("generate")(taxpose_ndf.plugin.hooks["generate"])
+    gen.callback()(lambda: None)
+    result = CliRunner().invoke(gen, ["generate", "--object", "mug", "--phase", "place", "-n", "2", "-o", str(data),
+                                      *SMALL])
+    assert result.exit_code == 0, result.output
+    register(taxpose_ndf.plugin)
+    try:
+        sets = [f"{k}={v}" for k, v in TINY.items()] + ["train.steps=2", "train.batch_size=2", "train.val_samples=2"]
+        result = CliRunner().invoke(taxpose_app, ["train", str(data), "-o", str(tmp_path / "run"),
+                                                  *[a for s in sets for a in ("--set", s)]])
+        assert result.exit_code == 0, result.output
+    finally:
+        unregister("ndf")
+    trained = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    assert trained["task"] == "ndf.mug_place" and trained["config"]["sample"]["occlude_action"] is True
+    out = tmp_path / "r.json"
+    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--grasp-model",
+                                         str(models["ndf.mug_grasp"]), "--place-model",
+                                         str(tmp_path / "run" / "model.pt"), "-o", str(out), *SMALL])
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["models"]["place"]["step"] == 2
