@@ -78,12 +78,12 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None, kind: str 
 
 
 def build_model(data: dict[str, Any], path: str | os.PathLike = "checkpoint"):
-    """The TAXPose network of a loaded checkpoint, in float32 and eval mode."""
+    """The network of a loaded checkpoint (TAX-Pose or Goal Flow), in float32 and eval mode, and its Config."""
     from taxpose_cli.config import from_dict
-    from taxpose_cli.model.taxpose import TAXPose
+    from taxpose_cli.model import build_network
 
     cfg = from_dict(data["config"], str(path))
-    model = TAXPose(cfg.model)
+    model = build_network(cfg)
     state = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
     try:
         model.load_state_dict(state)

@@ -17,6 +17,7 @@ from typing import Any
 
 from taxpose_cli.errors import TaxposeError
 from taxpose_cli.losses import LossConfig
+from taxpose_cli.model.goal_flow import GoalFlowConfig
 from taxpose_cli.model.taxpose import ModelConfig
 
 ROTATION_MODES = ("so3", "yaw", "none")
@@ -27,6 +28,8 @@ class SampleConfig:
     """How each training sample is drawn from a demo (App. E.1; the authors' augmentation)."""
 
     num_points: int = 1024  # points per object after downsampling (N)
+    action_points: int = 0  # points of the action cloud; 0 = num_points (PartNet-Mobility: 200)
+    anchor_points: int = 0  # points of the anchor cloud; 0 = num_points (PartNet-Mobility: 1800)
     sampling: str = "fps"  # "fps" (farthest-point) or "random"
     fps_variants: int = 8  # FPS results cached per un-occluded cloud (random starts), reused
     action_rotation: str = "so3"  # T_α rotation: "so3" (uniform up to the max angle), "yaw", "none"
@@ -49,6 +52,13 @@ class SampleConfig:
         for name in ("num_points", "fps_variants"):
             if getattr(self, name) < 1:
                 raise ValueError(f"sample.{name} = {getattr(self, name)}; expected ≥ 1")
+        for name in ("action_points", "anchor_points"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sample.{name} = {getattr(self, name)}; expected ≥ 0 (0 = sample.num_points)")
+
+    def points(self, role: str) -> int:
+        """Points per cloud of ``role`` ("action" or "anchor")."""
+        return getattr(self, f"{role}_points") or self.num_points
         for name in ("ball_prob", "plane_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"sample.{name} = {getattr(self, name)}; expected a probability")
@@ -81,13 +91,16 @@ class TrainConfig:
 @dataclass
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
+    goal_flow: GoalFlowConfig = field(default_factory=GoalFlowConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     sample: SampleConfig = field(default_factory=SampleConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self):
-        if self.sample.num_points < self.model.k:
-            raise ValueError(f"sample.num_points = {self.sample.num_points} is fewer than model.k = {self.model.k}")
+        for role in ("action", "anchor"):
+            if self.model.method == "taxpose" and self.sample.points(role) < self.model.k:
+                raise ValueError(f"sample.{role}_points = {self.sample.points(role)} is fewer than model.k = "
+                                 f"{self.model.k}")
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return dataclasses.asdict(self)

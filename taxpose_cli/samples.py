@@ -63,28 +63,34 @@ class PairSampler:
         return (demo.action_points - c).astype(np.float32), (demo.anchor_points - c).astype(np.float32), S @ T @ S_inv
 
     def _downsample_all(self, items: list[tuple[int, str, np.ndarray, bool]]) -> list[np.ndarray]:
-        """Downsample (demo, role, points, occluded) items; all fresh FPS runs go in one batched call.
+        """Downsample (demo, role, points, occluded) items to their role's point count.
 
-        Un-occluded clouds reuse one of ``fps_variants`` cached FPS results (random starts).
+        Un-occluded clouds reuse one of ``fps_variants`` FPS results per demo (each seeded by its
+        variant, so the cache is not state a resumed run needs); occluded clouds of a role are
+        farthest-point sampled afresh in one batched call.
         """
         cfg = self.cfg
-        if cfg.sampling != "fps":
-            return list(downsample([p for _, _, p, _ in items], cfg.num_points, cfg.sampling, self.rng))
         out: list[np.ndarray | None] = [None] * len(items)
-        fresh, fresh_keys = [], []
-        for j, (i, role, points, occluded) in enumerate(items):
-            key = None if occluded else (i, role, int(self.rng.integers(cfg.fps_variants)))
-            if key is not None and key in self._fps_cache:
+        for role in ("action", "anchor"):
+            n = cfg.points(role)
+            mine = [j for j, item in enumerate(items) if item[1] == role]
+            if cfg.sampling != "fps":
+                for j, cloud in zip(mine, downsample([items[j][2] for j in mine], n, cfg.sampling, self.rng)):
+                    out[j] = cloud
+                continue
+            occluded_js = []
+            for j in mine:
+                i, _, points, occluded = items[j]
+                if occluded:
+                    occluded_js.append(j)
+                    continue
+                key = (i, role, int(self.rng.integers(cfg.fps_variants)))
+                if key not in self._fps_cache:  # deterministic per key, so a resumed run refills it alike
+                    self._fps_cache[key] = downsample([points], n, "fps", np.random.default_rng(key[2]))[0]
                 out[j] = self._fps_cache[key]
-            else:
-                fresh.append(j)
-                fresh_keys.append(key)
-        if fresh:
-            sampled = downsample([items[j][2] for j in fresh], cfg.num_points, "fps", self.rng)
-            for j, key, cloud in zip(fresh, fresh_keys, sampled):
-                out[j] = cloud
-                if key is not None:
-                    self._fps_cache[key] = cloud
+            if occluded_js:
+                for j, cloud in zip(occluded_js, downsample([items[j][2] for j in occluded_js], n, "fps", self.rng)):
+                    out[j] = cloud
         return out  # type: ignore[return-value]
 
     def batch(self, size: int) -> Batch:
@@ -94,7 +100,7 @@ class PairSampler:
             i = int(self.rng.integers(len(self.demos)))
             a, b, T = self._centred[i]
             for role, pts, flag in (("action", a, cfg.occlude_action), ("anchor", b, cfg.occlude_anchor)):
-                cut = occlude(pts, cfg, max(cfg.num_points, self.min_points), self.rng) if flag else pts
+                cut = occlude(pts, cfg, max(cfg.points(role), self.min_points), self.rng) if flag else pts
                 items.append((i, role, cut, cut is not pts))
             T_demo.append(T)
             goals.append(self.demos[i].goal)

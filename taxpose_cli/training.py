@@ -26,8 +26,8 @@ from taxpose_cli import se3
 from taxpose_cli.checkpoint import load_checkpoint, save_checkpoint
 from taxpose_cli.config import Config, from_dict, to_toml
 from taxpose_cli.errors import TaxposeError, atomic_write
-from taxpose_cli.losses import taxpose_loss
-from taxpose_cli.model.taxpose import TAXPose, precision_context
+from taxpose_cli.model import build_network, network_loss, num_goals
+from taxpose_cli.model.taxpose import precision_context
 from taxpose_cli.samples import PairSampler
 
 
@@ -85,14 +85,14 @@ def init_distributed(device: torch.device) -> Dist:
 
 
 @torch.no_grad()
-def evaluate(model: TAXPose, batches: Sequence, device, precision: str) -> dict[str, float]:
+def evaluate(model, batches: Sequence, device, precision: str) -> dict[str, float]:
     """Mean rotation (°) and translation (m) errors of the predicted T_AB on fixed batches."""
     modes = [m.training for m in model.modules()]
     model.eval()
     rot, trans = [], []
     for b in batches:
         with precision_context(device, precision):
-            pred = model(b.P_a.to(device), b.P_b.to(device), b.goal.to(device) if model.cfg.num_goals else None)
+            pred = model(b.P_a.to(device), b.P_b.to(device), b.goal.to(device) if (b.goal >= 0).all() else None)
         T_pred, T_gt = pred.T_ab.cpu().double(), b.T_gt.double()
         rot.append(se3.rotation_error_deg(T_pred[:, :3, :3], T_gt[:, :3, :3]))
         trans.append(se3.translation_error(T_pred[:, :3, 3], T_gt[:, :3, 3]))
@@ -103,8 +103,12 @@ def evaluate(model: TAXPose, batches: Sequence, device, precision: str) -> dict[
             "rot_err_deg_median": float(rot_all.median()), "trans_err_m_median": float(trans_all.median())}
 
 
+def _min_points(cfg: Config) -> int:
+    return cfg.model.k if cfg.model.method == "taxpose" else 1
+
+
 def fixed_batches(demos, cfg: Config, seed: int, batch: int) -> list:
-    sampler = PairSampler(demos, cfg.sample, seed, cfg.model.k)
+    sampler = PairSampler(demos, cfg.sample, seed, _min_points(cfg))
     n = cfg.train.val_samples
     return [sampler.batch(min(batch, n - i)) for i in range(0, n, batch)]
 
@@ -182,10 +186,12 @@ def train(
         raise TaxposeError(out_dir, "already holds a run (checkpoints/last.pt): pass --resume, or a new --out")
 
     torch.manual_seed(cfg.train.seed)
-    model = TAXPose(cfg.model).to(dev)
+    model = build_network(cfg).to(dev)
+    loss_fn = network_loss(cfg)
+    goal_conditioned = num_goals(cfg) > 0
     optim = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                              fused=dev.type in ("cpu", "cuda"))
-    sampler = PairSampler(demos, cfg.sample, cfg.train.seed + 1000 * dist.rank, cfg.model.k)
+    sampler = PairSampler(demos, cfg.sample, cfg.train.seed + 1000 * dist.rank, _min_points(cfg))
     if state is not None:
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optimizer"])
@@ -196,9 +202,13 @@ def train(
     elif pretrained:
         from taxpose_cli.pretraining import load_embedding
 
+        if cfg.model.method != "taxpose":
+            raise TaxposeError("--pretrained-*", "pretrained embeddings are for TAX-Pose models, not Goal Flow")
         for role, path in pretrained.items():
             getattr(model, role).embed.load_state_dict(load_embedding(path, cfg.model))
-    embeds = (model.action.embed, model.anchor.embed)
+    embeds = (model.action.embed, model.anchor.embed) if cfg.model.method == "taxpose" else ()
+    if cfg.train.freeze_embedding and not embeds:
+        raise TaxposeError("train.freeze_embedding", "only TAX-Pose models have DGCNN embeddings to freeze")
     if cfg.train.freeze_embedding:
         for p in (p for e in embeds for p in e.parameters()):
             p.requires_grad_(False)
@@ -242,10 +252,10 @@ def train(
     t_last, steps_since = time.perf_counter(), 0
     for step in range(start_step + 1, cfg.train.steps + 1):
         b = sampler.batch(cfg.train.batch_size)
-        goal = b.goal.to(dev) if cfg.model.num_goals else None
+        goal = b.goal.to(dev) if goal_conditioned else None
         with precision_context(dev, prec):
             pred = net(b.P_a.to(dev), b.P_b.to(dev), goal)
-        terms = taxpose_loss(pred, b.T_gt.to(dev), b.P_a.to(dev), b.P_b.to(dev), cfg.loss)
+        terms = loss_fn(pred, b.T_gt.to(dev), b.P_a.to(dev), b.P_b.to(dev), cfg.loss)
         if not torch.isfinite(terms.total):
             raise TaxposeError(out_dir, f"loss became {float(terms.total)} at step {step}; lower train.lr")
         optim.zero_grad(set_to_none=True)
@@ -277,7 +287,7 @@ def train(
     return metrics
 
 
-def _check_replicas_agree(model: TAXPose, dist: Dist) -> None:
+def _check_replicas_agree(model, dist: Dist) -> None:
     """After data-parallel training every process must hold the same weights; then leave the group."""
     import torch.distributed as tdist
 

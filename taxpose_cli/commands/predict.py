@@ -81,8 +81,10 @@ class Predictor:
 
     def goal_index(self, goal: str | int | None, where: str = "--goal") -> int | None:
         from taxpose_cli.errors import TaxposeError
+        from taxpose_cli.model import num_goals
 
-        if not self.cfg.model.num_goals:
+        n_goals = num_goals(self.cfg)
+        if not n_goals:
             if goal not in (None, -1):
                 raise TaxposeError(where, "this model is not goal-conditioned")
             return None
@@ -94,12 +96,12 @@ class Predictor:
             index = int(goal)
         except ValueError:
             raise TaxposeError(where, f"unknown goal {goal!r} (goals: {', '.join(self.goal_names)})") from None
-        if not 0 <= index < self.cfg.model.num_goals:
-            raise TaxposeError(where, f"goal {index} out of range (0..{self.cfg.model.num_goals - 1})")
+        if not 0 <= index < n_goals:
+            raise TaxposeError(where, f"goal {index} out of range (0..{n_goals - 1})")
         return index
 
-    def prepare(self, points, where) -> "torch.Tensor":  # noqa: F821
-        """Check a (K, 3) cloud against the model's k and downsample it to the model's N."""
+    def prepare(self, points, where, role: str = "action") -> "torch.Tensor":  # noqa: F821
+        """Check a (K, 3) cloud against the model's k and downsample it to the model's N for ``role``."""
         import numpy as np
         import torch
 
@@ -107,12 +109,12 @@ class Predictor:
         from taxpose_cli.sampling import farthest_point_sample
 
         points = np.asarray(points, dtype=np.float64)
-        k = self.cfg.model.k
+        k = self.cfg.model.k if self.cfg.model.method == "taxpose" else 1
         if len(points) < k:
             raise TaxposeError(where, f"{len(points)} points, fewer than the model's k = {k} neighbours")
         if not np.isfinite(points).all():
             raise TaxposeError(where, "contains NaN or infinite coordinates")
-        n = self.cfg.sample.num_points
+        n = self.cfg.sample.points(role)
         if len(points) > n:
             points = farthest_point_sample([points], n, np.random.default_rng(self.seed))[0]
         return torch.as_tensor(points, dtype=torch.float32).unsqueeze(0)
@@ -132,7 +134,7 @@ class Predictor:
 
         pts_a, pts_b = read_cloud(action), read_cloud(anchor)
         goal_i = self.goal_index(goal)
-        T = self.run(self.prepare(pts_a, action), self.prepare(pts_b, anchor), goal_i)
+        T = self.run(self.prepare(pts_a, action, "action"), self.prepare(pts_b, anchor, "anchor"), goal_i)
         moved_pts = pts_a @ T[:3, :3].T + T[:3, 3]
         if moved is not None:
             write_cloud(moved, moved_pts)
@@ -164,7 +166,8 @@ class Predictor:
         for i, demo in enumerate(ds):
             where = f"{pairs} demo {i:06d}"
             g = self.goal_index(goal if goal is not None else demo.goal, where)
-            T = self.run(self.prepare(demo.action_points, where), self.prepare(demo.anchor_points, where), g)
+            T = self.run(self.prepare(demo.action_points, where, "action"),
+                         self.prepare(demo.anchor_points, where, "anchor"), g)
             record = {"index": i, "action_id": demo.action_id, "anchor_id": demo.anchor_id,
                       "transform": T.tolist()}
             if demo.transform is not None:

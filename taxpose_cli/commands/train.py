@@ -24,6 +24,7 @@ def train(
                                                      help="Embedding checkpoint of `taxpose pretrain` for the anchor."),
     freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
                                           help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
+    method: str = typer.Option("taxpose", "--method", help="taxpose, or goal-flow (the Goal Flow baseline)."),
 ):
     """Train a TAX-Pose model (App. E) on demos stored in HDF5.
 
@@ -56,10 +57,12 @@ def train(
         set_ = [*set_, "train.freeze_embedding=true"]
     cfg = resolve(defaults, config, set_)
     pretrained = {role: path for role, path in (("action", pretrained_action), ("anchor", pretrained_anchor)) if path}
-    if goal_names and cfg.model.num_goals != len(goal_names):
-        raise TaxposeError(data, f"dataset has {len(goal_names)} goals but model.num_goals = {cfg.model.num_goals}")
-    if not goal_names and cfg.model.num_goals:
-        raise TaxposeError(data, "model.num_goals > 0 but the dataset has no goal_names")
+    from taxpose_cli.model import num_goals
+
+    if goal_names and num_goals(cfg) != len(goal_names):
+        raise TaxposeError(data, f"dataset has {len(goal_names)} goals but {goal_key} = {num_goals(cfg)}")
+    if not goal_names and num_goals(cfg):
+        raise TaxposeError(data, f"{goal_key} > 0 but the dataset has no goal_names")
     val_demos = None
     if val is not None:
         vds = Dataset(val)

@@ -34,10 +34,14 @@ CORRESPONDENCE_MODES = ("attention", "dot")
 WEIGHT_MODES = ("l1_sigmoid", "softmax", "uniform")
 
 
+METHODS = ("taxpose", "goal_flow")
+
+
 @dataclass
 class ModelConfig:
     """Architecture of a TAX-Pose model (defaults: the paper's NDF configuration)."""
 
+    method: str = "taxpose"  # "taxpose", or "goal_flow": the Goal Flow baseline (settings in [goal_flow])
     emb_dims: int = 512  # embedding width φ, ψ (App. F.1.1 item 6 ablates 16)
     k: int = 20  # DGCNN neighbours, self included
     heads: int = 4  # attention heads of g_T
@@ -52,7 +56,7 @@ class ModelConfig:
     goal_dims: int = 64  # width of the projected goal code
 
     def __post_init__(self):
-        for name, value, allowed in (("cross", self.cross, CROSS_MODES),
+        for name, value, allowed in (("method", self.method, METHODS), ("cross", self.cross, CROSS_MODES),
                                      ("correspondence", self.correspondence, CORRESPONDENCE_MODES),
                                      ("weights", self.weights, WEIGHT_MODES)):
             if value not in allowed:

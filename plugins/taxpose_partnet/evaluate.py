@@ -1,0 +1,191 @@
+"""`taxpose eval partnet`: goal-inference errors on unseen anchors, laid out as Tables 9 and 11 – 14.
+
+Metrics (App. G.2.2), per test pair: E_t = ‖t_pred − t_gt‖ (metres) and E_R = the geodesic angle of
+R_predᵀ R_gt (degrees; the appendix's extra ½ is a typo, see ``taxpose_cli.se3.rotation_error_deg``).
+
+Averaging, as the paper's numbers show it: a cell is the mean over the pairs of one (goal, category); a
+goal's average (Tables 11 – 14, "AVG") is the mean of its cells over categories; a category's entry in
+Table 9 is the mean of its cells over goals; the overall average is the mean of the four goals' averages
+(e.g. TAX-Pose: (11.74 + 4.45 + 6.02 + 4.33) / 4 = 6.64°, Table 9).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+PAPER_ORDER = ("microwave", "dishwasher", "oven", "fridge", "table", "washingmachine", "safe", "drawer")
+
+
+def evaluate(
+    model: Path = typer.Option(..., "--model", "-m", help="Checkpoint (model.pt of `taxpose train`)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="HDF5 test pairs (`taxpose data generate partnet "
+                                                            "--split test`); without it they are made here."),
+    out: str = typer.Option("results.json", "--out", "-o", help="results.json path, or - for stdout."),
+    method: str = typer.Option("auto", "--method", help="auto (from the checkpoint), taxpose or goal-flow."),
+    goal: str = typer.Option("all", "--goal", help="Without --data: in, on, left, right or all."),
+    n: int = typer.Option(250, "-n", "--num", help="Without --data: test pairs to make (over every unseen "
+                                                   "instance × goal)."),
+    seed: int = typer.Option(1, "--seed", help="Seed of the test pairs made here and of the downsampling."),
+    objects: Optional[Path] = typer.Option(None, "--objects", help="Without --data: anchors from a folder in "
+                                                                 "PartNet-Mobility's layout."),
+    workers: int = typer.Option(1, "--workers", help="Without --data: processes rendering the pairs."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+):
+    """Evaluate a model on unseen PartNet-Mobility anchors: E_R (°) and E_t (m) per category and goal.
+
+    Examples:
+      taxpose eval partnet -m runs/pm_in/model.pt --data data/partnet/test_in.h5 -o results.json
+      taxpose eval partnet -m runs/pm_gc/model.pt --goal all -n 500 -o gc.json
+      taxpose eval partnet -m runs/goal_flow/model.pt --method goal-flow --data test.h5
+    """
+    import json
+    import tempfile
+
+    from taxpose_cli.errors import TaxposeError, atomic_write
+
+    from taxpose_cli.checkpoint import load_checkpoint
+
+    load_checkpoint(model)  # refuse a bad checkpoint before rendering anything
+    with tempfile.TemporaryDirectory() as tmp:
+        if data is None:  # rendered before the model is built: forked workers never inherit torch's threads
+            from taxpose_partnet.demos import Settings
+            from taxpose_partnet.generate import write
+
+            data = Path(tmp) / "pairs.h5"
+            settings = Settings(goal=goal, split="test", n=n, seed=seed,
+                                objects=str(objects.resolve()) if objects else None)
+            write(data, settings, list(range(n)), workers)
+        results = run(load_method(model, method, device, precision, seed), data)
+    if not results["results"]:
+        raise TaxposeError(data, "no pair of the dataset matches the model's goal")
+    print_tables(results)
+    text = json.dumps(results, indent=2) + "\n"
+    if out == "-":
+        typer.echo(text, nl=False)
+    else:
+        with atomic_write(out) as tmp_path:
+            tmp_path.write_text(text)
+
+
+class _Method:
+    """A loaded model behind one interface: ``predict(P_a, P_b, goal_name | None) -> (4, 4) numpy``."""
+
+    def __init__(self, name, predict, goal_names, info, task):
+        self.name, self.predict, self.goal_names, self.info, self.task = name, predict, goal_names, info, task
+
+
+def load_method(path: Path, method: str, device: str, precision: str, seed: int) -> _Method:
+    """Load a TAX-Pose or Goal Flow checkpoint through the core's Predictor (it dispatches on
+    ``model.method``); ``method`` other than "auto" must agree with the checkpoint."""
+    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.model import num_goals
+
+    if method not in ("auto", "taxpose", "goal-flow"):
+        raise TaxposeError("--method", f"{method!r}; expected auto, taxpose or goal-flow")
+    pr = Predictor(path, device, precision, seed)
+    found = pr.cfg.model.method.replace("_", "-")
+    if method != "auto" and method != found:
+        raise TaxposeError(path, f"is a {found} checkpoint, not {method}")
+    conditioned = num_goals(pr.cfg) > 0
+
+    def predict(P_a, P_b, goal):
+        g = pr.goal_index(goal) if conditioned else None
+        return pr.run(pr.prepare(P_a, "action", "action"), pr.prepare(P_b, "anchor", "anchor"), g)
+
+    return _Method(found, predict, pr.goal_names if conditioned else [], pr.model_info, pr.model_info["task"])
+
+
+def run(model: _Method, data: Path) -> dict:
+    """Predict every pair of ``data`` and aggregate (the results.json object)."""
+    import numpy as np
+    import torch
+    from rich.progress import Progress
+
+    from taxpose_cli import se3
+    from taxpose_cli.dataset import Dataset
+
+    ds = Dataset(data)
+    names = ds.info.goal_names
+    file_goal = ds.info.generator.get("goal")
+    only = model.task.split(".", 1)[1] if model.task.startswith("partnet.") and not model.goal_names else None
+    records = []
+    with Progress(transient=True) as bar:
+        job = bar.add_task("eval", total=len(ds))
+        for i, demo in enumerate(ds):
+            bar.advance(job)
+            goal = names[demo.goal] if names and demo.goal >= 0 else file_goal
+            if demo.transform is None or (only not in (None, "gc") and goal != only):
+                continue
+            T = model.predict(demo.action_points, demo.anchor_points, goal if model.goal_names else None)
+            T_gt, T_p = torch.as_tensor(demo.transform), torch.as_tensor(np.asarray(T))
+            records.append({"index": i, "anchor_id": demo.anchor_id, "action_id": demo.action_id,
+                            "category": demo.anchor_id.split("/", 1)[0] if "/" in demo.anchor_id else "unknown",
+                            "goal": goal or "unknown",
+                            "rot_err_deg": float(se3.rotation_error_deg(T_p[:3, :3], T_gt[:3, :3])),
+                            "trans_err_m": float(se3.translation_error(T_p[:3, 3], T_gt[:3, 3])),
+                            "transform": np.asarray(T).tolist()})
+    return {"method": model.name, "model": model.info, "data": str(data), "pairs": len(records),
+            "metrics": {"rot_err_deg": "E_R: geodesic angle of R_pred^T R_gt, degrees",
+                        "trans_err_m": "E_t: L2 distance of the translations, metres"},
+            "averaging": "cell = mean over a (goal, category)'s pairs; per goal = mean of its cells over categories; "
+                         "per category = mean of its cells over goals; average = mean of the per-goal averages",
+            **aggregate(records), "results": records}
+
+
+def _mean(rows: list[dict]) -> dict:
+    return {k: sum(r[k] for r in rows) / len(rows) for k in ("rot_err_deg", "trans_err_m")}
+
+
+def aggregate(records: list[dict]) -> dict:
+    """Cells, per-goal, per-category and overall averages (see the module docstring) of per-pair records."""
+    cells: dict[str, dict[str, dict]] = {}
+    for r in records:
+        cells.setdefault(r["goal"], {}).setdefault(r["category"], []).append(r)
+    cell = {g: {c: {**_mean(rows), "pairs": len(rows)} for c, rows in cats.items()} for g, cats in cells.items()}
+    per_goal = {g: {**_mean(list(cats.values())), "categories": cats} for g, cats in cell.items()}
+    by_cat: dict[str, dict] = {}
+    for g, cats in cell.items():
+        for c, v in cats.items():
+            by_cat.setdefault(c, {})[g] = v
+    per_category = {c: {**_mean(list(goals.values())), "goals": goals} for c, goals in by_cat.items()}
+    average = _mean([{k: v[k] for k in ("rot_err_deg", "trans_err_m")} for v in per_goal.values()]) if per_goal else {}
+    return {"average": average, "per_goal": per_goal, "per_category": per_category}
+
+
+def _ordered(cats) -> list[str]:
+    return [c for c in PAPER_ORDER if c in cats] + sorted(c for c in cats if c not in PAPER_ORDER)
+
+
+def print_tables(results: dict, console=None) -> None:
+    """Tables 9 and 11 – 14 in one, transposed to fit a terminal: a row per category (the paper's order) and
+    AVG; per goal the E_R / E_t columns of Tables 11 – 14; "all" (goals) the columns of Table 9."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console(stderr=True)
+    goals = [g for g in ("in", "on", "left", "right") if g in results["per_goal"]]
+    goals += sorted(set(results["per_goal"]) - set(goals))
+    t = Table(title=f"{results['method']}: goal inference errors on unseen anchors, {results['pairs']} pairs "
+                    "(E_R °, E_t m)", box=box.SIMPLE_HEAD, padding=0)
+    t.add_column("category", no_wrap=True, min_width=10)
+    for g in [*goals, "all"]:
+        t.add_column(f"{g}\nE_R", justify="right", no_wrap=True, width=6)
+        t.add_column("\nE_t", justify="right", no_wrap=True, width=5)
+
+    def cells(entry: dict | None) -> list[str]:
+        return ["–", "–"] if entry is None else [f"{entry['rot_err_deg']:.1f}", f"{entry['trans_err_m']:.2f}"]
+
+    per_cat = results["per_category"]
+    for c in _ordered(per_cat):
+        row = [x for g in goals for x in cells(per_cat[c]["goals"].get(g))]
+        t.add_row("washer" if c == "washingmachine" else c, *row, *cells(per_cat[c]))
+    t.add_section()
+    t.add_row("AVG", *[x for g in goals for x in cells(results["per_goal"][g])], *cells(results["average"]),
+              style="bold")
+    console.print(t)

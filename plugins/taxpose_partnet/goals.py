@@ -1,0 +1,160 @@
+"""Semantic goal sites of an anchor ("in", "on", "left", "right"), found on its geometry by ray casts.
+
+A site is where the bottom centre of the action object's bounding box goes (anchor frame, yaw 0); the action
+is then dropped onto the surface below its footprint (:func:`place`, the reference's "snap to surface") and
+must not touch the anchor. Found the same way for the procedural furniture and for real PartNet-Mobility
+models, with the chosen part opened:
+
+- **in**: grid points inside the cavity. Behind a door: points of the static body's box whose rays to the
+  back, both sides, up and down all hit the anchor while the ray to the front (−x) meets no static link (the
+  cavity opens through the opened door). In a drawer: points whose rays to the front, back, sides and down
+  hit the drawer. The point nearest the middle of those, snapped down onto the cavity's floor.
+- **on**: the highest surface of the static body, nearest its centre (top-down ray grid).
+- **left** / **right**: on the floor, beside the whole object (opened part included) on its +y / −y side,
+  SIDE_OFFSET beyond it, level with the body's centre in x.
+
+Which (category, goal) pairs are defined follows App. F.2.1 and the reference: a door that hides a side by
+its handedness (fridge right, safe, washing machine sides) or a top too tall to see (table) is left out.
+A site the nominal cameras cannot see is left out too (the reference drops such scenes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GOALS = ("in", "on", "left", "right")
+DEFINED = {"microwave": ("in", "on", "left", "right"), "dishwasher": ("in", "on", "left", "right"),
+           "oven": ("in", "on", "left", "right"), "fridge": ("in", "left"), "table": ("in", "left", "right"),
+           "washingmachine": ("in", "on"), "safe": ("in", "on"), "drawer": ("in", "on", "left", "right")}
+SIDE_OFFSET = 0.25  # m beyond the object's side: the largest action half-width (0.18 m) plus 5 cm
+CLEARANCE = 0.002  # m left between a placed action object and the surface under it
+
+
+@dataclass
+class GoalSite:
+    goal: str
+    support: np.ndarray  # (3,) bottom centre of the action's bounding box, anchor frame (yaw 0)
+    ceiling: float  # z from which the footprint is dropped onto the surface
+
+
+def find_sites(scene, goals=GOALS, grid: int = 12, check_visible: bool = True) -> dict[str, GoalSite | None]:
+    """Sites of ``goals`` for the anchor loaded in ``scene`` (at yaw 0); None for an undefined goal."""
+    category = scene.anchor.instance.category
+    out: dict[str, GoalSite | None] = {}
+    for goal in goals:
+        site = None
+        if goal in DEFINED[category]:
+            site = {"in": _inside, "on": _top, "left": _side, "right": _side}[goal](scene, goal, grid)
+        if site is not None and check_visible and not visible(scene, site):
+            site = None
+        out[goal] = site
+    return out
+
+
+def _hits_anchor(scene, starts, dirs, length, links=None):
+    """Whether each ray hits the anchor (and, with ``links``, one of those links)."""
+    body, link, _ = scene.rays(starts, starts + dirs * length)
+    ok = body == scene.anchor.body
+    if links is not None:
+        ok &= np.isin(link, list(links))
+    return ok
+
+
+def _inside(scene, goal, grid):
+    drawer = scene.anchor.instance.category in ("table", "drawer")
+    lo, hi = scene.anchor_aabb("part" if drawer else "static")
+    lo, hi = lo + 0.01, hi - 0.01
+    axes = [np.linspace(lo[k], hi[k], grid) for k in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    L = float(np.linalg.norm(hi - lo)) + 0.1
+    part = [j for j in range(scene.p.getNumJoints(scene.anchor.body)) if j not in scene.anchor.static_links]
+    if drawer:
+        need = [(-1, 0, 0), (1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, -1)]
+        ok = np.ones(len(pts), bool)
+        for d in need:
+            ok &= _hits_anchor(scene, pts, np.array(d, float), L, part)
+    else:
+        ok = np.ones(len(pts), bool)
+        for d in [(1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]:
+            ok &= _hits_anchor(scene, pts, np.array(d, float), L)
+        ok &= ~_hits_anchor(scene, pts, np.array([-1.0, 0, 0]), L, scene.anchor.static_links)
+    cand = pts[ok]
+    if len(cand) == 0:
+        return None
+    if drawer:  # prefer the part of the tray pulled out of the body (nothing above it)
+        open_top = ~_hits_anchor(scene, cand, np.array([0, 0, 1.0]), L)
+        cand = cand[open_top] if open_top.any() else cand
+    centre = cand.mean(axis=0)
+    for c in cand[np.argsort(np.linalg.norm(cand - centre, axis=1))][:10]:
+        body, _, pos = scene.rays(c[None], (c - [0, 0, L])[None])
+        if body[0] == scene.anchor.body:
+            return GoalSite(goal, np.array([c[0], c[1], pos[0, 2]]), float(c[2]))
+    return None
+
+
+def _top(scene, goal, grid):
+    lo, hi = scene.anchor_aabb("static")
+    ext = hi - lo
+    xs = np.linspace(lo[0] + 0.15 * ext[0], hi[0] - 0.15 * ext[0], grid)
+    ys = np.linspace(lo[1] + 0.15 * ext[1], hi[1] - 0.15 * ext[1], grid)
+    xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    starts = np.column_stack([xy, np.full(len(xy), hi[2] + 1.0)])
+    body, link, pos = scene.rays(starts, starts - [0, 0, ext[2] + 1.1])
+    hit = (body == scene.anchor.body) & np.isin(link, scene.anchor.static_links)
+    if not hit.any():
+        return None
+    z = pos[hit, 2]
+    top = pos[hit][z >= z.max() - 0.03]
+    c = (lo[:2] + hi[:2]) / 2
+    best = top[np.argmin(np.linalg.norm(top[:, :2] - c, axis=1))]
+    return GoalSite(goal, best, float(hi[2] + 1.0))
+
+
+def _side(scene, goal, grid):
+    lo, hi = scene.anchor_aabb("all")
+    slo, shi = scene.anchor_aabb("static")
+    y = hi[1] + SIDE_OFFSET if goal == "left" else lo[1] - SIDE_OFFSET
+    return GoalSite(goal, np.array([(slo[0] + shi[0]) / 2, y, lo[2]]), float(lo[2] + 0.5))
+
+
+def place(scene, site: GoalSite, name: str, scale: float) -> np.ndarray:
+    """Base position (3,) of action ``name`` at ``scale`` on ``site``: its footprint dropped onto the surface."""
+    from taxpose_partnet.action_objects import bounds
+
+    lo, hi = bounds(name)
+    lo, hi = lo * scale, hi * scale
+    c = (lo[:2] + hi[:2]) / 2
+    fx = np.linspace(lo[0], hi[0], 5) - c[0] + site.support[0]
+    fy = np.linspace(lo[1], hi[1], 5) - c[1] + site.support[1]
+    xy = np.stack(np.meshgrid(fx, fy, indexing="ij"), axis=-1).reshape(-1, 2)
+    starts = np.column_stack([xy, np.full(len(xy), site.ceiling)])
+    body, _, pos = scene.rays(starts, starts - [0, 0, site.ceiling - site.support[2] + 0.3])
+    hit = body == scene.anchor.body
+    floor = max(float(pos[hit, 2].max()), site.support[2]) if hit.any() else site.support[2]
+    return np.array([site.support[0] - c[0], site.support[1] - c[1], floor + CLEARANCE - lo[2]])
+
+
+def fits(scene, site: GoalSite, name: str, scale: float) -> np.ndarray | None:
+    """The base position of ``place`` if the action there is collision-free, else None."""
+    pos = place(scene, site, name, scale)
+    body = scene.add_action(name, scale, pos)
+    try:
+        return None if scene.collides(body, scene.anchor.body) else pos
+    finally:
+        scene.remove(body)
+
+
+def visible(scene, site: GoalSite, min_pixels: int = 30) -> bool:
+    """Whether the nominal cameras see a block (scale 3) on the site."""
+    from taxpose_partnet.render import cameras
+
+    pos = place(scene, site, "block", 3.0)
+    body = scene.add_action("block", 3.0, pos)
+    try:
+        lo, hi = scene.anchor_aabb("all")
+        _, ids = scene.render(cameras((lo + hi) / 2, 4, None, 160, 120, height_m=1.8))
+        return int((ids == body).sum()) >= min_pixels // 4
+    finally:
+        scene.remove(body)

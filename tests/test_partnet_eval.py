@@ -1,0 +1,160 @@
+"""`taxpose eval partnet`: E_t / E_R, the paper's averaging, results.json (plugin taxpose_partnet)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from taxpose_cli import se3
+from taxpose_cli.checkpoint import save_checkpoint
+from taxpose_cli.config import Config, apply_overrides
+from taxpose_cli.dataset import Demo, write_dataset
+from taxpose_cli.plugins import register, unregister
+from taxpose_partnet.evaluate import aggregate
+
+GOALS = ["in", "on", "left", "right"]
+TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
+
+
+@pytest.fixture
+def cli(monkeypatch, tmp_path_factory):
+    import taxpose_partnet
+    from taxpose_cli.cli import app
+
+    monkeypatch.setenv("TAXPOSE_PARTNET_OBJECTS", str(tmp_path_factory.getbasetemp() / "pm-objects"))
+    register(taxpose_partnet.plugin)
+    runner = CliRunner()
+    yield lambda *args: runner.invoke(app, [str(a) for a in args])
+    unregister("partnet")
+
+
+def test_errors_of_hand_made_poses():
+    R = se3.axis_angle_to_matrix(torch.tensor([[0.0, 0, 1]], dtype=torch.float64), torch.tensor([math.radians(30)],
+                                                                                                dtype=torch.float64))[0]
+    assert float(se3.rotation_error_deg(R, torch.eye(3, dtype=torch.float64))) == pytest.approx(30.0)
+    assert float(se3.translation_error(torch.tensor([3.0, 4.0, 0.0]), torch.zeros(3))) == pytest.approx(5.0)
+
+
+def _records(table: dict) -> list[dict]:
+    return [{"goal": g, "category": c, "rot_err_deg": v[0], "trans_err_m": v[1]}
+            for g, cats in table.items() for c, v in cats.items()]
+
+
+def test_averaging_reproduces_table_9_from_tables_11_to_14():
+    # TAX-Pose's cells of Tables 11 – 14 (categories in the paper's order, each defined pair)
+    cells = {
+        "in": dict(zip(["microwave", "dishwasher", "oven", "fridge", "table", "washingmachine", "safe", "drawer"],
+                       [(5.81, .11), (1.82, .08), (5.92, .11), (3.67, .07), (19.54, .41), (7.96, .63), (5.96, .12),
+                        (43.27, .33)])),
+        "on": dict(zip(["microwave", "dishwasher", "oven", "washingmachine", "safe", "drawer"],
+                       [(4.21, .12), (2.29, .10), (2.73, .09), (5.77, .10), (5.81, .13), (5.89, .19)])),
+        "left": dict(zip(["microwave", "dishwasher", "oven", "fridge", "table", "drawer"],
+                         [(12.73, .28), (1.59, .11), (2.91, .12), (4.41, .08), (12.12, .34), (6.38, .12)])),
+        "right": dict(zip(["microwave", "dishwasher", "oven", "table", "drawer"],
+                          [(4.64, .14), (2.48, .11), (3.91, .15), (6.47, .17), (4.17, .08)])),
+    }
+    out = aggregate(_records(cells))
+    table9 = {"microwave": 6.85, "dishwasher": 2.05, "oven": 3.87, "fridge": 4.04, "table": 12.71,
+              "washingmachine": 6.87, "safe": 5.89, "drawer": 14.93}
+    for cat, want in table9.items():
+        assert out["per_category"][cat]["rot_err_deg"] == pytest.approx(want, abs=0.006), cat
+    assert out["per_category"]["table"]["trans_err_m"] == pytest.approx((0.41 + 0.34 + 0.17) / 3)
+    for goal, want in (("in", 11.74), ("on", 4.45), ("right", 4.33)):  # (Table 13's AVG, 6.02, is not its cells' mean)
+        assert out["per_goal"][goal]["rot_err_deg"] == pytest.approx(want, abs=0.006)
+    assert out["average"]["rot_err_deg"] == pytest.approx(np.mean([v["rot_err_deg"] for v in out["per_goal"].values()]))
+
+
+def test_a_cell_is_the_mean_of_its_pairs():
+    recs = [{"goal": "in", "category": "oven", "rot_err_deg": r, "trans_err_m": t} for r, t in ((1, 0.1), (3, 0.3))]
+    recs.append({"goal": "on", "category": "oven", "rot_err_deg": 10.0, "trans_err_m": 1.0})
+    out = aggregate(recs)
+    assert out["per_goal"]["in"]["categories"]["oven"] == {"rot_err_deg": 2.0, "trans_err_m": pytest.approx(0.2), "pairs": 2}
+    assert out["per_category"]["oven"]["rot_err_deg"] == pytest.approx(6.0)  # (2 + 10) / 2, not (1 + 3 + 10) / 3
+    assert out["average"]["rot_err_deg"] == pytest.approx(6.0)
+
+
+def _taxpose_checkpoint(path, task="partnet.in", goal_names=()):
+    from taxpose_cli.model.taxpose import TAXPose
+
+    overrides = dict(TINY, **({"model.num_goals": len(goal_names)} if goal_names else {}))
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(0)
+    save_checkpoint(path, {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
+                           "model": TAXPose(cfg.model).state_dict(), "step": 0})
+    return path
+
+
+def _pairs(path, rng):
+    demos = []
+    for k, (cat, goal) in enumerate([("microwave", 0), ("microwave", 1), ("oven", 0), ("drawer", 3)]):
+        T = np.eye(4)
+        T[:3, 3] = rng.uniform(-1, 1, 3)
+        demos.append(Demo(rng.normal(size=(50, 3)).astype(np.float32) * 0.05,
+                          rng.normal(size=(300, 3)).astype(np.float32) * 0.5, action_id="block",
+                          anchor_id=f"{cat}/{cat}_{k:03d}", goal=goal, transform=T))
+    write_dataset(path, demos, task="partnet.gc", phase="test", goal_names=GOALS)
+    return path
+
+
+def test_tiny_eval_writes_results_per_category(cli, tmp_path):
+    data = _pairs(tmp_path / "test.h5", np.random.default_rng(0))
+    model = _taxpose_checkpoint(tmp_path / "model.pt")
+    out = tmp_path / "results.json"
+    r = cli("eval", "partnet", "-m", model, "--data", data, "-o", out, "--device", "cpu", "--precision", "fp32")
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    assert res["method"] == "taxpose" and res["pairs"] == 2  # a partnet.in model is scored on the "in" pairs
+    assert set(res["per_category"]) == {"microwave", "oven"} and set(res["per_goal"]) == {"in"}
+    cell = res["per_category"]["oven"]["goals"]["in"]
+    assert cell["pairs"] == 1 and cell["rot_err_deg"] >= 0 and cell["trans_err_m"] >= 0
+    first = res["results"][0]
+    T = np.array(first["transform"])
+    assert first["trans_err_m"] == pytest.approx(np.linalg.norm(T[:3, 3] - _gt_translation(data, first["index"])))
+    assert res["average"]["trans_err_m"] == pytest.approx(res["per_goal"]["in"]["trans_err_m"])
+
+
+def _gt_translation(path, i):
+    from taxpose_cli.dataset import Dataset
+
+    return Dataset(path)[i].transform[:3, 3]
+
+
+def test_goal_conditioned_and_goal_flow_models(cli, tmp_path):
+    from taxpose_cli.model.goal_flow import GoalFlow, GoalFlowConfig
+
+    data = _pairs(tmp_path / "test.h5", np.random.default_rng(1))
+    gc = _taxpose_checkpoint(tmp_path / "gc.pt", "partnet.gc", GOALS)
+    r = cli("eval", "partnet", "-m", gc, "--data", data, "-o", tmp_path / "gc.json", "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    assert set(json.loads((tmp_path / "gc.json").read_text())["per_goal"]) == {"in", "on", "right"}
+    gf_cfg = GoalFlowConfig(sa1_npoint=16, sa1_radius=0.3, sa1_nsample=8, sa1_width=8, sa2_npoint=4, sa2_radius=0.6,
+                            sa2_nsample=4, sa2_width=8, global_width=16, fp_width=8, head_width=8)
+    save_checkpoint(tmp_path / "gf.pt", {"task": "partnet.in", "goal_names": [],
+                                         "config": {"model": {"method": "goal_flow"}, "goal_flow": gf_cfg.to_dict(),
+                                                    "sample": {"num_points": 96}},
+                                         "model": GoalFlow(gf_cfg).state_dict(), "step": 0})
+    r = cli("eval", "partnet", "-m", tmp_path / "gf.pt", "--data", data, "-o", "-")
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output[r.output.index("{"):])
+    assert res["method"] == "goal-flow" and res["pairs"] == 2
+
+
+def test_eval_makes_its_own_test_pairs(cli, tmp_path):
+    model = _taxpose_checkpoint(tmp_path / "model.pt", "partnet.on")
+    out = tmp_path / "r.json"
+    r = cli("eval", "partnet", "-m", model, "--goal", "on", "-n", 2, "-o", out, "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    assert res["pairs"] == 2 and set(res["per_goal"]) == {"on"}
+    assert all(r["anchor_id"].split("/")[1] in _unseen() for r in res["results"])
+
+
+def _unseen():
+    from taxpose_partnet.furniture import CATEGORIES, instance_ids
+
+    return {i for c in CATEGORIES for i in instance_ids(c, "test")}
