@@ -6,36 +6,36 @@ Order per training sample, as the authors train: occlude, then downsample, then 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 
 def farthest_point_sample(clouds: list[np.ndarray], n: int, rng: np.random.Generator) -> np.ndarray:
-    """Farthest-point sample ``n`` points from each cloud, batched: list of (K_i, 3) -> (B, n, 3).
+    """Farthest-point sample ``n`` points from each cloud, batched: list of (K_i, 3) -> (B, n, 3) float32.
 
     Clouds of different sizes are padded by repeating their first point (a duplicate is at distance 0
     from a chosen point, so it is never picked while other points remain). A cloud with fewer than
-    ``n`` points is padded by repeating randomly chosen points. The start point is random.
+    ``n`` points keeps all its points and is padded by repeating randomly chosen ones. The start point
+    is random. Vectorised over the batch in numpy on separate x, y, z planes (far faster than torch
+    for this loop of small steps).
     """
     B = len(clouds)
-    K = max(len(c) for c in clouds)
-    padded = np.empty((B, K, 3), dtype=np.float32)
     sizes = np.array([len(c) for c in clouds])
+    K = int(sizes.max())
+    padded = np.empty((B, K, 3), dtype=np.float32)
     for i, c in enumerate(clouds):
         padded[i, : len(c)] = c
         padded[i, len(c):] = c[0]
-    pts = torch.from_numpy(padded)  # (B, K, 3)
-    starts = torch.from_numpy(rng.integers(0, sizes))
     m = min(n, K)
-    chosen = torch.empty(B, m, dtype=torch.long)
-    dist = torch.full((B, K), float("inf"))
-    cur = starts
-    ar = torch.arange(B)
+    x, y, z = (np.ascontiguousarray(padded[..., d]) for d in range(3))  # (B, K) each
+    ar = np.arange(B)
+    dist = np.full((B, K), np.inf, dtype=np.float32)
+    chosen = np.empty((B, m), dtype=np.int64)
+    cur = rng.integers(0, sizes)
     for j in range(m):
         chosen[:, j] = cur
-        d = ((pts - pts[ar, cur].unsqueeze(1)) ** 2).sum(-1)  # (B, K)
-        dist = torch.minimum(dist, d)
-        cur = dist.argmax(dim=1)
-    out = pts[ar.unsqueeze(1), chosen].numpy()  # (B, m, 3)
+        cx, cy, cz = x[ar, cur][:, None], y[ar, cur][:, None], z[ar, cur][:, None]
+        np.minimum(dist, (x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2, out=dist)
+        cur = dist.argmax(axis=1)
+    out = padded[ar[:, None], chosen]  # (B, m, 3)
     result = np.empty((B, n, 3), dtype=np.float32)
     for i in range(B):
         k_i = min(sizes[i], n)

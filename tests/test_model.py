@@ -175,3 +175,24 @@ def test_small_model_overfits_one_pair():
         T16 = model.eval()(P_a, P_b).T_ab
     assert se3.rotation_error_deg(T16[:, :3, :3], T_gt[:, :3, :3]).item() < 5.0
     assert se3.translation_error(T16[:, :3, 3], T_gt[:, :3, 3]).item() < 0.01
+
+
+def test_farthest_point_sampling_spreads_points_and_keeps_small_clouds():
+    from taxpose_cli.sampling import farthest_point_sample
+
+    rng = np.random.default_rng(0)
+    # two tight clusters far apart: FPS must take points from both even when asked for 2
+    cloud = np.concatenate([rng.normal(size=(500, 3)) * 0.01, rng.normal(size=(20, 3)) * 0.01 + 5.0])
+    two = farthest_point_sample([cloud], 2, rng)[0]
+    assert abs(two[0, 0] - two[1, 0]) > 4.0
+    small = rng.normal(size=(30, 3))
+    out = farthest_point_sample([cloud, small], 64, rng)
+    assert out.shape == (2, 64, 3)
+    assert len(np.unique(out[0], axis=0)) == 64  # distinct picks from the big cloud
+    assert {tuple(p) for p in out[1]} == {tuple(p) for p in small.astype(np.float32)}  # all 30 kept, padded
+    # FPS covers the cloud: every point is near a sample, much nearer than with a random subset
+    dense = rng.uniform(-1, 1, size=(4000, 3))
+    fps = farthest_point_sample([dense], 100, rng)[0]
+    rand = dense[rng.choice(4000, 100, replace=False)]
+    cover = lambda s: np.sqrt(((dense[:, None] - s[None]) ** 2).sum(-1)).min(1).max()  # noqa: E731
+    assert cover(fps) < 0.8 * cover(rand)

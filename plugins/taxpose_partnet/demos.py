@@ -207,20 +207,12 @@ class DemoMaker:
 
 
 def fps(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Farthest-point sample ``n`` of (K, 3) ``points`` from a random start, float32 (n, 3); a cloud of fewer
-    than ``n`` points is padded with random repeats. (One cloud in numpy: ~25x faster here than the batched
-    torch loop of ``taxpose_cli.sampling`` on 2 cores.)"""
-    p = np.ascontiguousarray(points, dtype=np.float32)
-    if len(p) <= n:
-        return np.concatenate([p, p[rng.integers(0, len(p), n - len(p))]]) if len(p) < n else p.copy()
-    idx = np.empty(n, dtype=np.int64)
-    idx[0] = rng.integers(len(p))
-    d = np.full(len(p), np.inf, dtype=np.float32)
-    for j in range(1, n):
-        diff = p - p[idx[j - 1]]
-        d = np.minimum(d, np.einsum("ij,ij->i", diff, diff))
-        idx[j] = int(d.argmax())
-    return p[idx]
+    """Farthest-point sample ``n`` of (K, 3) ``points`` from a random start, float32 (n, 3) (the core's
+    sampler; a cloud of fewer than ``n`` points is padded with random repeats)."""
+    from taxpose_cli.sampling import farthest_point_sample
+
+    return farthest_point_sample([np.asarray(points, dtype=np.float32)], n, rng)[0]
+
 
 _CLOUD_SCENES: dict = {}
 
