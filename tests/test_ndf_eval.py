@@ -13,7 +13,6 @@ from typer.testing import CliRunner
 import taxpose_ndf
 import taxpose_ndf.evaluate as E
 from taxpose_cli.checkpoint import save_checkpoint
-from taxpose_cli.cli import _Group
 from taxpose_cli.config import Config, apply_overrides
 from taxpose_cli.model.taxpose import TAXPose
 
@@ -41,9 +40,9 @@ def models(tmp_path_factory):
 
 
 def _app() -> typer.Typer:
-    app = typer.Typer(cls=_Group)
-    app.command("eval")(taxpose_ndf.plugin.hooks["eval"])
-    app.callback()(lambda: None)
+    """The real CLI: `taxpose eval ndf` is mounted from the installed plugin's entry point."""
+    from taxpose_cli.cli import app
+
     return app
 
 
@@ -55,7 +54,7 @@ def _settings(models, trials=1, pose="upright"):
 
 def test_one_trial_through_the_eval_hook(models, tmp_path):
     out = tmp_path / "results.json"
-    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--seed", "3",
+    result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--seed", "3",
                                          "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
                                          str(models["ndf.mug_place"]), "-o", str(out), "--device", "cpu",
                                          "--precision", "fp32", "--render", str(tmp_path / "png"), *SMALL])
@@ -126,7 +125,7 @@ def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
         extra, message = ["--objects", str(tmp_path / "empty")], "no objects"
     else:
         extra, message = ["--pose", "sideways"], "--pose"
-    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--grasp-model", grasp,
+    result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--grasp-model", grasp,
                                          "--place-model", place, "-o", str(tmp_path / "r.json"), *extra, *SMALL])
     assert result.exit_code == 2, result.output
     assert message in result.output
@@ -135,7 +134,7 @@ def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
 
 def test_the_default_models_are_looked_for_in_data_models(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    result = CliRunner().invoke(_app(), ["eval", "--object", "bottle", "--trials", "1", *SMALL])
+    result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "bottle", "--trials", "1", *SMALL])
     assert result.exit_code == 2
     assert "data/models/ndf_bottle_grasp.pt: no such checkpoint" in result.output
 
@@ -147,10 +146,7 @@ def test_generate_train_eval_end_to_end(models, tmp_path):
     from taxpose_cli.plugins import register, unregister
 
     data = tmp_path / "mug_place.h5"
-    gen = typer.Typer(cls=_Group)
-    gen.command("generate")(taxpose_ndf.plugin.hooks["generate"])
-    gen.callback()(lambda: None)
-    result = CliRunner().invoke(gen, ["generate", "--object", "mug", "--phase", "place", "-n", "2", "-o", str(data),
+    result = CliRunner().invoke(taxpose_app, ["data", "generate", "ndf", "--object", "mug", "--phase", "place", "-n", "2", "-o", str(data),
                                       *SMALL])
     assert result.exit_code == 0, result.output
     register(taxpose_ndf.plugin)
@@ -164,7 +160,7 @@ def test_generate_train_eval_end_to_end(models, tmp_path):
     trained = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
     assert trained["task"] == "ndf.mug_place" and trained["config"]["sample"]["occlude_action"] is True
     out = tmp_path / "r.json"
-    result = CliRunner().invoke(_app(), ["eval", "--object", "mug", "--trials", "1", "--grasp-model",
+    result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--grasp-model",
                                          str(models["ndf.mug_grasp"]), "--place-model",
                                          str(tmp_path / "run" / "model.pt"), "-o", str(out), *SMALL])
     assert result.exit_code == 0, result.output

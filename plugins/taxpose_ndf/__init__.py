@@ -4,7 +4,8 @@ Tasks ``ndf.<object>_grasp`` (action: the Panda's gripper, anchor: the object) a
 (action: the object, anchor: the rack for a mug, the slab for a bowl or bottle). Hooks: ``generate``
 (``taxpose data generate ndf``) and ``eval`` (``taxpose eval ndf``). The benchmark's facts are in
 ``../shared/notes/ndf-protocol.md``; modules: shapes/objects (procedural meshes, ShapeNet layout), scene and
-robot (PyBullet), checks (grasp and place tests), demos/generate (datasets), evaluate (the benchmark).
+robot (PyBullet), checks (grasp and place tests), demos/generate (datasets), execute (the executed place:
+planned carry and release), evaluate (the benchmark).
 
 Importing this package is cheap: PyBullet, trimesh and torch load only when a hook runs.
 """

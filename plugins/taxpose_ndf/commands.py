@@ -71,12 +71,20 @@ def evaluate(
     height: int = typer.Option(480, "--height", help="Camera image height."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+    executed: bool = typer.Option(True, "--executed/--no-executed",
+                                  help="Also carry each grasped object along a planned path to the predicted pose "
+                                       "and release it (Overall_mp); costs ~3 s a trial."),
+    hold: str = typer.Option("constraint", "--hold", help="How the hand holds the object while carrying it: "
+                             "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
 ):
-    """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall).
+    """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall, overall_mp).
 
     Grasp: the predicted hand pose, pre-grasp 0.10 m back, approach, close; success if a finger pad is within
     2 mm of the object (a lift test is the stricter second figure). Place: the object teleported to the
-    predicted pose; success if it touches the rack/slab after 2 s. Examples:
+    predicted pose; success if it touches the rack/slab after 2 s. Executed place (with --executed, the
+    default): the grasped object carried along a planned path (OMPL + FCL on meshes from the clouds) to the
+    predicted pose and released; success if after 4 s it touches the rack/slab and not the table or floor.
+    Examples:
       taxpose eval ndf --object mug --pose upright --trials 100 -o results.json
       taxpose eval ndf --object bowl --pose arbitrary --grasp-model g.pt --place-model p.pt --workers 2
     """
@@ -93,6 +101,8 @@ def evaluate(
         raise TaxposeError("--pose", f"{pose!r}; expected upright or arbitrary")
     if trials < 1 or workers < 1:
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
+    if hold not in ("constraint", "friction"):
+        raise TaxposeError("--hold", f"{hold!r}; expected constraint or friction")
     ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
     grasp_model = grasp_model or DEFAULT_MODELS / f"ndf_{object}_grasp.pt"
     place_model = place_model or DEFAULT_MODELS / f"ndf_{object}_place.pt"
@@ -101,7 +111,7 @@ def evaluate(
     settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
-                "device": device, "precision": precision, "model_info": info}
+                "device": device, "precision": precision, "executed": executed, "hold": hold, "model_info": info}
     if render:
         render.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)
@@ -121,11 +131,19 @@ def _table(console, r: dict) -> None:
     t = Table(title=f"{r['task']} ({r['pose']}, {r['trials']} trials, seed {r['seed']})")
     for col in ("metric", "value"):
         t.add_column(col)
+    mp = r.get("overall_mp") is not None
     for key in ("grasp", "lift", "place", "place_strict", "overall", "overall_lift", "overall_strict"):
-        t.add_row(key, f"{r[key]:.2f}")
+        value = f"{r[key]:.2f}"
+        if key == "overall":  # the executed place beside the teleported one
+            value += f"   overall_mp: {r['overall_mp']:.2f}" if mp else "   overall_mp: - (--no-executed)"
+        t.add_row(key, value)
+    if mp:
+        t.add_row("place_mp (of grasped)", f"{r['place_mp']:.2f}   strict overall_mp: {r['overall_mp_strict']:.2f}")
+        t.add_row("outcomes_mp", ", ".join(f"{k} {v}" for k, v in r["outcomes_mp"].items() if v))
     t.add_row("place@t (m)", "  ".join(f"{k}: {v:.2f}" for k, v in r["place_at"].items()))
     t.add_row("overall@t (m)", "  ".join(f"{k}: {v:.2f}" for k, v in r["overall_at"].items()))
     t.add_row("outcomes", ", ".join(f"{k} {v}" for k, v in r["outcomes"].items()))
     t.add_row("re-drawn trials", str(r["redrawn"]))
-    t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s")
+    extra = f" (executed place {r['executed']['seconds_mean']:.1f} s of it)" if mp else ""
+    t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s{extra}")
     console.print(t)

@@ -71,10 +71,11 @@ def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator) 
         hd /= np.linalg.norm(hd)
         n = np.cross([0, 0, 1.0], hd)
         # hanging: the opening's axis along the peg, the body below it (its handle direction the most upward
-        # direction perpendicular to the peg), the mug's mouth toward +x
+        # direction perpendicular to the peg), the mug's mouth toward −x, facing the robot, so that the hand
+        # holding the rim can reach the pose (mouth toward +x puts the hand ~15 cm out of the Panda's reach)
         up = np.array([0, 0, 1.0]) - PEG_DIR[2] * PEG_DIR
         up /= np.linalg.norm(up)
-        R = np.stack([up, PEG_DIR, np.cross(up, PEG_DIR)], 1) @ np.stack([hd, n, [0, 0, 1.0]], 1).T
+        R = np.stack([up, -PEG_DIR, np.cross(up, -PEG_DIR)], 1) @ np.stack([hd, n, [0, 0, 1.0]], 1).T
         on_axis = PEG_TIP - rng.uniform(0.05, 0.08) * PEG_DIR
         # the opening's far inner edge rests on the peg (1 mm above it)
         t = on_axis + up * (PEG_RADIUS + 0.001) - R @ (s * np.array(geometry["handle_far"]))

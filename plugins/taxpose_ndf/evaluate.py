@@ -7,6 +7,13 @@ cloud had fewer than 1024 points (the trial is re-drawn and the re-draw counted)
 Frames: for grasp the action is the gripper (parked at a known hand pose H0) and the anchor the object, so
 the hand goes to T_grasp · H0; for place the action is the object (pose T0) and the hand is out of the way,
 so the object is teleported to T_place · T0.
+With ``settings["executed"]`` (the CLI's default; off when the key is absent) a grasped object is also
+carried along a planned path to T_place · T0 and released (:mod:`taxpose_ndf.execute`): the simulation is
+saved right after the grasp's lift, the teleported place runs as before, then the saved state is restored
+for the executed place, so the teleport's figures do not depend on the option.
+With ``settings["oracle"]`` the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
+for the two models' predictions (no checkpoints are loaded): a check of the frames and of the benchmark's
+physics, whose figures are the ceiling a model can reach.
 """
 
 from __future__ import annotations
@@ -19,11 +26,13 @@ import numpy as np
 
 from taxpose_ndf.checks import run_grasp, run_place, sample_start, start_object
 from taxpose_ndf.demos import ANCHOR
+from taxpose_ndf.execute import EXECUTED_KINDS
 from taxpose_ndf.scene import CLOUD_POINTS, sample_cloud
 
 THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)
 MAX_REDRAWS = 20
 PLACE_KINDS = ("penetrates", "falls", "misses")
+ORACLE_STREAM, PLAN_STREAM = 1, 2  # extra words of a trial's seed sequence (its own rng is left as it was)
 _state: dict = {}
 
 
@@ -51,16 +60,35 @@ def _init(settings: dict) -> None:
     c = settings["object"]
     _state.clear()
     _state.update(settings=settings, scene=Scene(ANCHOR[c], settings["width"], settings["height"]),
-                  library=ObjectLibrary(c, settings["objects"]),
-                  grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
-                                       settings["precision"], settings["seed"]),
-                  place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
-                                       settings["precision"], settings["seed"]))
+                  library=ObjectLibrary(c, settings["objects"]))
+    if not settings.get("oracle"):
+        _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
+                                           settings["precision"], settings["seed"]),
+                      place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
+                                           settings["precision"], settings["seed"]))
 
 
 def _predict(pred, action: np.ndarray, anchor: np.ndarray) -> np.ndarray | None:
     T = pred.run(pred.prepare(action, "action cloud"), pred.prepare(anchor, "anchor cloud"), None)
     return T if np.isfinite(T).all() else None
+
+
+def trial_seed(rec: dict, stream: int) -> int:
+    """A seed (< 2**31) for one more random stream of the trial ``rec``, independent of the trial's rng."""
+    words = [_state["settings"]["seed"], rec["trial"], rec["attempts"] - 1, stream]
+    return int(np.random.SeedSequence(words).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def oracle_poses(rec: dict, T_obj: np.ndarray, H0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The demos' targets as the two 'predictions': (T_grasp, T_place), in the models' frames (module doc)."""
+    from taxpose_ndf.demos import estimate_geometry, grasp_target, place_target
+
+    asset = _state["library"].get(rec["instance"])
+    geometry = asset.geometry or estimate_geometry(asset)
+    rng = np.random.default_rng(trial_seed(rec, ORACLE_STREAM))
+    T_grasp = grasp_target(asset, geometry, rec["scale"], T_obj) @ np.linalg.inv(H0)
+    T_place = place_target(asset, geometry, rec["scale"], rng) @ np.linalg.inv(T_obj)
+    return T_grasp, T_place
 
 
 def draw_trial(index: int):
@@ -85,25 +113,45 @@ def draw_trial(index: int):
 
 
 def run_trial(index: int) -> dict:
+    from taxpose_ndf.execute import ExecuteSettings, resume_after_grasp, run_executed_place
+
     t0 = time.perf_counter()
     s, scene = _state["settings"], _state["scene"]
     rng, rec, clouds, hold = draw_trial(index)
     obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) for k in ("object", "anchor", "gripper"))
     T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
-    T_g = _predict(_state["grasp"], gripper, obj)
+    oracle = oracle_poses(rec, T_obj, H0) if s.get("oracle") else None
+    T_g = oracle[0] if oracle else _predict(_state["grasp"], gripper, obj)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}
     else:
         grasp = run_grasp(scene, T_g @ H0, hold).to_dict()
     if hold is not None and T_g is None:
         scene.p.removeConstraint(hold, physicsClientId=scene.cid)
-    T_p = _predict(_state["place"], obj, anchor)
+    executed = s.get("executed", False)
+    saved = scene.p.saveState(physicsClientId=scene.cid) if executed and grasp["grasp"] else None
+    T_p = oracle[1] if oracle else _predict(_state["place"], obj, anchor)
     if T_p is None:
         place = {"place": False, "strict": False, "penetration": 0.0, "touched": False}
         kind = "misses"
     else:
         result = run_place(scene, T_p @ T_obj, s["object"])
         place, kind = result.to_dict(), result.kind()
+    if executed:
+        t1 = time.perf_counter()
+        if saved is None:
+            mp = {"place": False, "kind": "no_grasp"}
+        elif T_p is None:
+            mp = {"place": False, "kind": "misses"}
+        else:  # back to the moment after the grasp's lift, then carry the object there
+            scene.p.restoreState(saved, physicsClientId=scene.cid)
+            resume_after_grasp(scene)
+            mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
+                                    trial_seed(rec, PLAN_STREAM),
+                                    ExecuteSettings(hold=s.get("hold", "constraint"))).to_dict()
+        if saved is not None:
+            scene.p.removeState(saved, physicsClientId=scene.cid)
+        mp["seconds"] = time.perf_counter() - t1
     if s["render"]:
         from taxpose_cli.render import render_cross_pose
 
@@ -117,8 +165,11 @@ def run_trial(index: int) -> dict:
     outcome = "success" if grasp["grasp"] and place["place"] else ("no_grasp" if not grasp["grasp"] else kind)
     rec.update(grasp=grasp["grasp"], lift=grasp["lift"], ik_error=grasp["ik_error"], place=place["place"],
                place_strict=place["strict"], penetration=place["penetration"], place_kind=kind, outcome=outcome,
-               T_grasp=None if T_g is None else T_g.tolist(), T_place=None if T_p is None else T_p.tolist(),
-               seconds=time.perf_counter() - t0)
+               T_grasp=None if T_g is None else T_g.tolist(), T_place=None if T_p is None else T_p.tolist())
+    if executed:
+        rec.update(place_mp=mp["place"], place_mp_kind=mp["kind"], executed=mp,
+                   outcome_mp="success" if grasp["grasp"] and mp["place"] else mp["kind"])
+    rec["seconds"] = time.perf_counter() - t0
     return rec
 
 
@@ -131,7 +182,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
     mean = lambda a: float(a.mean()) if n else 0.0  # noqa: E731
     outcomes = Counter(r["outcome"] for r in records)
     c = settings["object"]
-    return {
+    out = {
         "task": f"ndf.{c}", "tasks": {"grasp": f"ndf.{c}_grasp", "place": f"ndf.{c}_place"}, "object": c,
         "pose": settings["pose"], "trials": n, "seed": settings["seed"],
         "grasp": mean(g), "place": mean(pl), "overall": mean(g & pl),
@@ -155,6 +206,35 @@ def summarize(records: list[dict], settings: dict) -> dict:
             "redrawn": "trials re-drawn because the object's cloud had fewer than 1024 points",
         },
     }
+    out.update(place_mp=None, overall_mp=None)
+    if settings.get("executed"):
+        tried = [r for r in records if r["place_mp_kind"] != "no_grasp"]
+        mp = col("place_mp")
+        outcomes_mp = Counter(r["outcome_mp"] for r in records)
+        seconds = [r["executed"]["seconds"] for r in tried]
+        out.update(
+            place_mp=float(np.mean([r["place_mp"] for r in tried])) if tried else 0.0,
+            overall_mp=mean(g & mp),
+            overall_mp_strict=mean(g & np.array([bool(r["place_mp"] and r["executed"]["strict"]) for r in records])),
+            outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
+            failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
+            executed={"attempted": len(tried), "hold": settings.get("hold", "constraint"),
+                      "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
+                      "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
+        out["definitions"].update(
+            place_mp="executed place, over the trials with a grasp: the object carried along a planned path (OMPL "
+                     "RRTConnect + FCL on meshes from the dense clouds, to a pre-place pose, then a straight "
+                     "approach) to the predicted pose, released, 960 steps; success if it touches the rack/slab "
+                     "and not the table or floor",
+            overall_mp="grasp and executed place, over all trials (overall_mp_strict: and the strict place check)",
+            outcomes_mp="one per trial: success, no_grasp, a planner status (start_in_collision, "
+                        "goal_in_collision: the goal > 1 cm inside the reconstructions or no free pre-place pose, "
+                        "no_path), unreachable (no continuous IK solution for the arm, or none at the goal), "
+                        "dropped (not in the fingers at the end of the carry), falls (touched the anchor after "
+                        "the release, then left it or touched the table or floor), misses (never touched it)",
+            executed="attempted: trials with a grasp; hold: constraint (a fixed hand-object joint while carried) "
+                     "or friction (the fingers alone); seconds_mean, steps_mean: per attempted trial")
+    return out
 
 
 def run_eval(settings: dict, progress=None) -> dict:

@@ -1,0 +1,443 @@
+"""The executed place (Overall_mp): carry the grasped object along a planned path to the predicted pose,
+release it, wait 960 steps (4 s); success if it touches the rack/slab and not the table or the floor.
+
+Frames: world, z up, metres. Object poses are 4x4 world transforms of its upright frame; hand poses those of
+``panda_hand`` (column vectors, p' = R p + t; on a row array P @ R.T + t). The planner's poses are *motions*
+in world frame of the object as it is held now: ``moved_T_held`` takes the held object (and its cloud) to a
+pose along the path, so the object is at ``moved_T_held · T_held`` and the hand, rigidly with it, at
+``moved_T_held · H_held`` (hand pose = object pose · object_T_hand, object_T_hand fixed as measured after
+the grasp).
+
+Plan (:func:`plan_place`): meshes are reconstructed (``taxpose_cli.planning.meshing.reconstruct``) from the
+*dense* observed clouds (all the cameras' segmented pixels, not the model's 1024 points) of the object,
+moved to where it is held, and of the anchor; the table top is the support plane. The goal touches the
+anchor by design (a mug's handle resting on the peg, a bowl 1 mm above the slab) and the reconstructions are
+about a slab's half-thickness (~4 mm) fatter than the surfaces, so, as in NDF's own executed place, the
+project's planner (OMPL RRTConnect + FCL, seeded, bounded by collision checks) plans to a *pre-place* pose
+backed off from the goal along a fixed retreat (rack: up the peg's axis, past its tip; slab: straight up),
+and a straight final approach joins it to the goal. The goal and the approach's poses may penetrate the
+reconstructed anchor or the table by at most ``tolerance`` (1 cm). Statuses are the planner's:
+start_in_collision (the held object), goal_in_collision (the goal penetrates more than the tolerance, or no
+pre-place pose is free), no_path (no path within the check budget, or the final approach penetrates more
+than the tolerance).
+
+Arm (:func:`arm_motion`): the hand follows the path's hand poses by PyBullet IK, pose by pose and
+continuously; where no IK solution is continuous along it (turning a mug from upright to hanging takes
+100-180° of wrist roll and the Panda's wrist joints reach their limits), the carry to the pre-place pose is
+a straight joint-space move instead, each sample's object pose (forward kinematics) checked with the same
+collision checker; the final approach always follows the plan. The arm itself is not collision-checked.
+No continuous solution (or none at the goal: out of reach) is the kind ``unreachable``.
+
+Execute (:func:`run_executed_place`): joint position control, step-based speeds, the fingers closing with
+velocity control and force 50 throughout; with ``hold="constraint"`` (the default, as NDF does) a fixed
+hand-object constraint also holds the object while it is carried (friction alone lets it slip; ``hold =
+"friction"`` measures that). Then release (drop the constraint, open the fingers), move the hand 0.10 m back
+along its approach axis with the robot-object collisions off (as NDF does), turn them back on and simulate
+960 steps. Outcome kinds: success, the three planner statuses, unreachable, dropped (not in the fingers at
+the end of the carry), falls (touched the anchor after the release, then left it or touched the table or
+floor), misses (never touched it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from taxpose_ndf.scene import PEG_DIR, TABLE_TOP
+
+PLAN_KINDS = ("start_in_collision", "goal_in_collision", "no_path")
+PHYSICS_KINDS = ("unreachable", "dropped", "falls", "misses")
+EXECUTED_KINDS = (*PLAN_KINDS, *PHYSICS_KINDS)
+RETREAT = {"rack": PEG_DIR, "slab": np.array([0.0, 0.0, 1.0])}  # world directions from the goal to pre-place
+PREPLACE = {"rack": (0.12, 0.16, 0.20), "slab": (0.08, 0.12, 0.16)}  # metres tried in order (first free)
+EXTRA_SEEDS = 12  # random (fixed) IK seeds for the goal's configurations, beyond the robot's own
+JOINT_STEP = 0.02  # rad: the spacing of the collision checks along a joint-space carry
+
+
+@dataclass
+class ExecuteSettings:
+    voxel: float = 0.004  # reconstruction grid (m): 4 mm keeps a mug's handle hole (>= 21 mm) open
+    max_checks: int = 20_000  # collision checks for OMPL's search (the bound; no wall clock)
+    simplify_checks: int = 2_000  # collision checks for the path shortcutting
+    planner: str = "RRTConnect"
+    tolerance: float = 0.01  # how deep (m) the goal and the final approach may be in the reconstructions (as
+    # the teleport's "penetrates"): a contact goal is ~4-5 mm in them (their slabs are ~4 mm thick a side)
+    reach: float = 0.01  # the largest IK error (m + 0.1 rad) along the path before it counts as unreachable
+    jump: float = 0.5  # the most any joint may move (rad) between consecutive path poses
+    hold: str = "constraint"  # constraint (a fixed hand-object joint while carried, as NDF) or friction (the
+    # fingers alone: the 10 g object turns in them as the hand tilts it, 1-13 cm + 0.1 rad of slip, and half
+    # the arbitrary-pose oracle places fail on the slip alone)
+    carry_speed: float = 0.2  # m/s of the hand along the planned path
+    approach_speed: float = 0.1  # m/s along the final approach
+    turn_speed: float = 1.0  # rad/s at most
+    settle_steps: int = 60  # after the carry and after the approach, for the arm to catch up
+    release_steps: int = 48  # opening the fingers (0.2 s)
+    retreat: float = 0.10  # hand back along its approach axis after the release (m) ...
+    retreat_steps: int = 120  # ... in this many steps
+    wait_steps: int = 960  # 4 s, the protocol's wait
+
+    def __post_init__(self):
+        if self.hold not in ("friction", "constraint"):
+            raise ValueError(f"hold must be friction or constraint, got {self.hold!r}")
+        if not (self.voxel > 0 and self.tolerance >= 0 and self.max_checks >= 1):
+            raise ValueError(f"bad settings: voxel {self.voxel}, tolerance {self.tolerance}, "
+                             f"max_checks {self.max_checks}")
+
+
+@dataclass
+class PlacePlan:
+    status: str  # success or one of PLAN_KINDS
+    detail: str
+    poses: list = field(default_factory=list)  # moved_T_held (4, 4), held -> pre-place -> goal
+    approach_from: int = 0  # index of the pre-place pose: poses[approach_from:] are the final approach
+    preplace: float | None = None  # the retreat used (m)
+    checks: int = 0  # collision checks: the planner's and the approach's
+    goal_depth: float = 0.0  # penetration (m) of the goal in the reconstructions
+    approach_depth: float = 0.0  # deepest penetration (m) along the final approach
+    path_length: float = 0.0  # centroid travel (m), carry + approach
+    checker: object = field(default=None, repr=False)  # the CollisionChecker (action = the held object)
+
+    def summary(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("poses", "checker")}
+        d["num_poses"] = len(self.poses)
+        return d
+
+
+def _translation(v) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = v
+    return T
+
+
+def _move(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: np.ndarray, anchor: str,
+               seed: int, settings: ExecuteSettings | None = None) -> PlacePlan:
+    """Plan the held object (its dense cloud (K, 3) where it is held, world) to ``goal_T_held`` (4, 4: the
+    motion that takes it to the goal), past the anchor's cloud (M, 3) and above the table.
+
+    The planner (``taxpose_cli.planning.planner.plan_path``) goes to the first collision-free pre-place pose
+    (the goal moved by PREPLACE[anchor] along RETREAT[anchor]); a straight final approach at the planner's
+    step size joins it to the goal, each of its poses (goal included) checked with the tolerance.
+    """
+    from taxpose_cli.planning.collision import CollisionChecker, table_height
+    from taxpose_cli.planning.meshing import reconstruct
+    from taxpose_cli.planning.planner import PlanSettings, plan_path
+
+    s = settings or ExecuteSettings()
+    held_points = np.asarray(held_points, dtype=np.float64)
+    anchor_points = np.asarray(anchor_points, dtype=np.float64)
+    rec_held = reconstruct(held_points, s.voxel, where="object cloud")
+    rec_anchor = reconstruct(anchor_points, s.voxel, where="anchor cloud")
+    table_z = table_height([held_points, anchor_points], [rec_held, rec_anchor], TABLE_TOP)
+    checker = CollisionChecker(rec_anchor, rec_held, table_z)
+    plan = PlanSettings(planner=s.planner, seed=seed, max_checks=s.max_checks, simplify_checks=s.simplify_checks)
+
+    def depth(T: np.ndarray) -> float:
+        return checker.penetration_depth(T) if checker.in_collision(T) else 0.0
+
+    goal_depth = depth(goal_T_held)
+    if goal_depth > s.tolerance:
+        return PlacePlan("goal_in_collision", f"the goal penetrates by {goal_depth * 1000:.1f} mm",
+                         checks=checker.checks, goal_depth=goal_depth)
+    for retreat in PREPLACE[anchor]:
+        pre_T_held = _translation(retreat * RETREAT[anchor]) @ goal_T_held
+        if not checker.in_collision(pre_T_held):
+            break
+    else:
+        return PlacePlan("goal_in_collision", f"no free pre-place pose {PREPLACE[anchor]} m from the goal",
+                         checks=checker.checks, goal_depth=goal_depth)
+    result = plan_path(checker, held_points, anchor_points, pre_T_held, plan)
+    if result.status != "success":
+        return PlacePlan(result.status, f"to the pre-place pose: {result.message}", checks=checker.checks,
+                         goal_depth=goal_depth, preplace=retreat)
+    # the final approach: pre-place -> goal in a straight line, at most step_m apart
+    n = max(1, math.ceil(retreat / plan.step_m))
+    approach = [_translation((1 - k / n) * retreat * RETREAT[anchor]) @ goal_T_held for k in range(1, n + 1)]
+    deepest = max([goal_depth] + [depth(T) for T in approach[:-1]])
+    length = result.path_length + retreat
+    if deepest > s.tolerance:
+        return PlacePlan("no_path", f"the final approach penetrates by {deepest * 1000:.1f} mm",
+                         checks=checker.checks, goal_depth=goal_depth, approach_depth=deepest, preplace=retreat)
+    poses = list(result.poses) + approach
+    return PlacePlan("success", f"{result.message}; approach {retreat:.2f} m", poses, len(result.poses) - 1,
+                     retreat, checker.checks, goal_depth, deepest, length, checker)
+
+
+# -- execution ----------------------------------------------------------------------------------------------
+def _solve(robot, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """IK for the hand at ``T_hand`` from ``q0`` (7,): a few iterations with the null space drawn to ``rest``
+    (7,), then plain ones (PyBullet's null-space solution is only a few mm accurate): (q, error in
+    m + 0.1 rad). Kinematic: the arm is left at q."""
+    from taxpose_ndf.robot import FINGER_OPEN, HAND, LOWER, UPPER
+    from taxpose_ndf.scene import quat_of
+
+    p = robot.p
+    q = np.asarray(q0, dtype=float)
+    if rest is not None:
+        # the null space needs lists over all 9 movable joints (arm + fingers), or PyBullet ignores them
+        lower, upper = [*LOWER, 0.0, 0.0], [*UPPER, FINGER_OPEN, FINGER_OPEN]
+        ranges = [u - lo for lo, u in zip(lower, upper)]
+        robot.set_joints(q, fingers=None)
+        for _ in range(4):
+            sol = p.calculateInverseKinematics(robot.body, HAND, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3]),
+                                               lower, upper, ranges, [*map(float, rest), 0.0, 0.0],
+                                               maxNumIterations=100, residualThreshold=1e-6,
+                                               physicsClientId=robot.cid)
+            q = np.clip(np.array(sol[:7]), LOWER, UPPER)
+            robot.set_joints(q, fingers=None)
+    q, err = robot._ik_from(q, T_hand, 8)
+    return q, float(err)
+
+
+def _ends(robot, T_hand: np.ndarray, q_now: np.ndarray) -> tuple[list[np.ndarray], float]:
+    """The distinct configurations (7,) found for the hand at ``T_hand`` from the arm's state, the robot's
+    IK seeds and EXTRA_SEEDS fixed random ones, nearest to ``q_now`` first (max joint difference); and the
+    least IK error found (m + 0.1 rad: over 1 mm, the pose is out of reach)."""
+    from taxpose_ndf.robot import LOWER, SEEDS, UPPER
+
+    extra = np.random.default_rng(0).uniform(LOWER, UPPER, (EXTRA_SEEDS, 7))  # the same every call
+    ends, least = [], np.inf
+    for seed in [q_now, *map(np.array, SEEDS), *extra]:
+        q, err = _solve(robot, T_hand, seed)
+        least = min(least, err)
+        if err < 1e-3 and not any(np.abs(q - e).max() < 1e-2 for e in ends):
+            ends.append(q)
+    return sorted(ends, key=lambda e: float(np.abs(e - q_now).max())), float(least)
+
+
+def _chain(robot, hands: list[np.ndarray], q_start: np.ndarray, end: np.ndarray | None, jump: float):
+    """Solve the hand poses one after the other from ``q_start``: each from the straight joint-space line
+    toward ``end`` (drawn to it) or, where that lands more than ``jump`` rad from the previous solution (or
+    with no ``end``), from the previous solution. (qs, errors); a jump counts as an error of 1."""
+    qs, errors, prev = [], [], q_start
+    for k, H in enumerate(hands):
+        q, err = None, np.inf
+        if end is not None:
+            line = q_start + (k + 1) / len(hands) * (end - q_start)
+            q, err = _solve(robot, H, line, line)
+        if q is None or np.abs(q - prev).max() > jump or err > 1e-3:
+            q2, err2 = _solve(robot, H, prev)
+            if q is None or err2 < err or np.abs(q - prev).max() > jump:
+                q, err = q2, err2
+        if np.abs(q - prev).max() > jump:
+            err = max(err, 1.0)  # the arm would swing through the scene
+        qs.append(q)
+        errors.append(err)
+        prev = q
+    return qs, errors
+
+
+@dataclass
+class ArmMotion:
+    ok: bool  # every IK error within ``reach`` (and no jump)
+    mode: str  # path (the hand follows the planned path), joints (a checked joint-space carry) or none
+    ik_error: float  # the largest IK error of the chosen motion (m + 0.1 rad)
+    goal_ik_error: float  # the least IK error found for the goal's hand pose (out of reach if > 1 mm)
+    carry: list = field(default_factory=list)  # joint targets (7,) to the pre-place pose
+    approach: list = field(default_factory=list)  # joint targets along the final approach
+    carry_hands: list = field(default_factory=list)  # the hand poses (4, 4) of ``carry`` (for the speeds)
+    approach_hands: list = field(default_factory=list)
+    checks: int = 0  # collision checks of the joint-space carry
+
+
+def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -> ArmMotion:
+    """Joint targets that carry the hand along the plan (hand = moved_T_held · H_held).
+
+    First the planned path itself, pose by pose (:func:`_chain`, toward each of a few configurations of
+    the goal). Where no IK solution is continuous along it (a wrist joint reaches its limit: turning a mug
+    from upright to hanging takes ~100-180° of wrist roll) the carry to the pre-place pose is made in joint
+    space instead: the straight joint-space line to a configuration from which the final approach is
+    continuous, sampled every ``JOINT_STEP`` rad, each sample's object pose (forward kinematics) checked
+    with the plan's collision checker as the planner checks its own. The final approach always follows the
+    plan. Kinematic only: the arm is put back where it was."""
+    saved = robot._save()
+    q_now = robot.joints()
+    hands = [T @ H_held for T in plan.poses[1:]]
+    k = plan.approach_from  # hands[k - 1] is the pre-place pose
+    ends, goal_error = _ends(robot, hands[-1], q_now)
+    best = ArmMotion(False, "none", np.inf, goal_error)  # no configuration at the goal: out of reach
+    for end in ends[:3]:
+        qs, errors = _chain(robot, hands, q_now, end, s.jump)
+        if max(errors) < best.ik_error:
+            best = ArmMotion(max(errors) <= s.reach, "path", max(errors), goal_error, qs[:k], qs[k:], hands[:k],
+                             hands[k:])
+        if best.ok:
+            break
+    checks, H_inv = 0, np.linalg.inv(H_held)
+    for end in ends if not best.ok else ():
+        back, errors = _chain(robot, hands[k - 1:-1][::-1], end, None, s.jump)  # goal -> pre-place
+        if max(errors) > s.reach:
+            continue
+        q_pre = back[-1]
+        n = max(1, math.ceil(float(np.abs(q_pre - q_now).max()) / JOINT_STEP))
+        line, line_hands = [], []
+        for i in range(1, n + 1):
+            q = q_now + i / n * (q_pre - q_now)
+            robot.set_joints(q, fingers=None)
+            H = robot.hand_pose()
+            checks += 1
+            if plan.checker.in_collision(H @ H_inv):
+                break
+            line.append(q)
+            line_hands.append(H)
+        else:
+            best = ArmMotion(True, "joints", max(errors), goal_error, line, back[:-1][::-1] + [end], line_hands,
+                             hands[k:], checks)
+            break
+    best.checks = checks
+    robot._restore(saved)
+    _hold_arm(robot)
+    return best
+
+
+def _hold_arm(robot) -> None:
+    """Arm position targets = where it is (IK leaves targets of its own)."""
+    from taxpose_ndf.robot import ARM
+
+    p = robot.p
+    p.setJointMotorControlArray(robot.body, ARM, p.POSITION_CONTROL, targetPositions=list(robot.joints()),
+                                forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=robot.cid)
+
+
+def _drive(scene, qs: list[np.ndarray], hands: list[np.ndarray], speed: float, turn_speed: float) -> int:
+    """Drive the arm through the joint waypoints ``qs`` (joint position control), each leg in as many steps
+    as its hand motion at ``speed`` (m/s) and ``turn_speed`` (rad/s) needs; returns the steps."""
+    from taxpose_ndf.robot import ARM
+
+    robot, p = scene.robot, scene.p
+    prev, steps = robot.hand_pose(), 0
+    for q, H in zip(qs, hands):
+        p.setJointMotorControlArray(robot.body, ARM, p.POSITION_CONTROL, targetPositions=list(q),
+                                    forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=scene.cid)
+        dist = float(np.linalg.norm(H[:3, 3] - prev[:3, 3]))
+        n = max(2, math.ceil(240 * max(dist / speed, _angle(prev[:3, :3], H[:3, :3]) / turn_speed)))
+        scene.step(n)
+        steps, prev = steps + n, H
+    return steps
+
+
+def _angle(A: np.ndarray, B: np.ndarray) -> float:
+    """The angle (rad) of the rotation between two rotation matrices (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1.0, 1.0)))
+
+
+def _robot_object_collisions(scene, enable: bool) -> None:
+    p = scene.p
+    for link in range(-1, p.getNumJoints(scene.robot.body, physicsClientId=scene.cid)):
+        p.setCollisionFilterPair(scene.object, scene.robot.body, -1, link, int(enable), physicsClientId=scene.cid)
+
+
+def resume_after_grasp(scene) -> None:
+    """After ``restoreState`` to the moment the grasp was lifted: motor commands are not part of a saved
+    state, so hold the arm where it is and keep closing the fingers (force 50); the collision filters the
+    teleported place turned off are turned on again."""
+    from taxpose_ndf.robot import CLOSE_FORCE, FINGERS
+
+    p, robot = scene.p, scene.robot
+    _hold_arm(robot)
+    p.setJointMotorControlArray(robot.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-0.1] * 2,
+                                forces=[CLOSE_FORCE] * 2, physicsClientId=scene.cid)
+    p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 1, physicsClientId=scene.cid)
+    _robot_object_collisions(scene, True)
+
+
+@dataclass
+class ExecutedPlace:
+    place: bool  # the protocol's figure: touches the anchor, not the table or floor, after the wait
+    kind: str  # success or one of EXECUTED_KINDS
+    strict: bool  # and the strict check (mug on the peg; bowl/bottle upright on the slab)
+    touched: bool  # touched the anchor at some moment after the release
+    hold: str  # friction or constraint
+    held: bool  # a finger pad within 2 mm of the object at the end of the carry
+    slip: float  # how far (m + 0.1 rad) the object moved in the hand during the carry
+    ik_error: float | None  # the largest IK error of the arm's motion (m + 0.1 rad)
+    goal_ik_error: float | None  # the least IK error found at the goal's hand pose (> 1 mm: out of reach)
+    goal_error: float | None  # object pose at release vs the goal (m + 0.1 rad)
+    carry: str | None  # path (the hand followed the planned path), joints (a checked joint-space carry), none
+    carry_checks: int  # collision checks of a joint-space carry
+    steps: int  # simulation steps, carry to the end of the wait
+    plan: dict  # PlacePlan.summary()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: np.ndarray,
+                       T_observed: np.ndarray, anchor_points: np.ndarray, seed: int,
+                       settings: ExecuteSettings | None = None) -> ExecutedPlace:
+    """Plan and execute the place of the object now in the hand to the object pose ``T_goal`` (4, 4).
+
+    ``object_points`` (K, 3) is the object's dense cloud observed at its pose ``T_observed``, ``anchor_points``
+    (M, 3) the anchor's; the object's pose now (held) comes from the simulation, the cloud is moved with it.
+    """
+    from taxpose_ndf.checks import strict_place
+    from taxpose_ndf.robot import CLOSE_FORCE, FINGER_OPEN, FINGERS, HAND, pose_error
+
+    s = settings or ExecuteSettings()
+    p, robot, cid = scene.p, scene.robot, scene.cid
+    T_held, H_held = scene.object_pose(), robot.hand_pose()
+    held_T_observed = T_held @ np.linalg.inv(T_observed)
+    plan = plan_place(_move(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
+                      scene.anchor, seed, s)
+
+    def result(kind, place=False, **kw):
+        base = dict(strict=False, touched=False, held=True, slip=0.0, ik_error=None, goal_ik_error=None,
+                    goal_error=None, steps=0, carry=None, carry_checks=0)
+        base.update(kw)
+        return ExecutedPlace(place, kind, hold=s.hold, plan=plan.summary(), **base)
+
+    if plan.status != "success":
+        return result(plan.status)
+    object_T_hand = np.linalg.inv(T_held) @ H_held
+    motion = arm_motion(robot, plan, H_held, s)
+    arm = dict(ik_error=float(motion.ik_error) if np.isfinite(motion.ik_error) else None,
+               goal_ik_error=motion.goal_ik_error, carry=motion.mode,
+               carry_checks=motion.checks)
+    if not motion.ok:
+        return result("unreachable", **arm)
+    hold = None
+    if s.hold == "constraint":
+        pos, quat = p.getBasePositionAndOrientation(scene.object, physicsClientId=cid)
+        hand = p.getLinkState(robot.body, HAND, physicsClientId=cid)
+        inv_pos, inv_quat = p.invertTransform(hand[0], hand[1])  # the link's inertial frame
+        rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, pos, quat)
+        hold = p.createConstraint(robot.body, HAND, scene.object, -1, p.JOINT_FIXED, [0, 0, 0], rel_pos, [0, 0, 0],
+                                  parentFrameOrientation=rel_quat, physicsClientId=cid)
+        p.changeConstraint(hold, maxForce=200.0, physicsClientId=cid)
+    steps = _drive(scene, motion.carry, motion.carry_hands, s.carry_speed, s.turn_speed)
+    scene.step(s.settle_steps)
+    steps += _drive(scene, motion.approach, motion.approach_hands, s.approach_speed, s.turn_speed)
+    scene.step(s.settle_steps)
+    steps += 2 * s.settle_steps
+    T_now = scene.object_pose()
+    slip = pose_error(np.linalg.inv(T_now) @ robot.hand_pose(), object_T_hand)
+    goal_error = pose_error(T_now, T_goal)
+    held = bool(robot.pads_near(scene.object, 0.002))
+    # release: open, let go, back the hand out along its approach axis (no robot-object contacts), wait
+    if hold is not None:
+        p.removeConstraint(hold, physicsClientId=cid)
+    p.setJointMotorControlArray(robot.body, FINGERS, p.POSITION_CONTROL, targetPositions=[FINGER_OPEN] * 2,
+                                forces=[CLOSE_FORCE] * 2, physicsClientId=cid)
+    scene.step(s.release_steps)
+    _robot_object_collisions(scene, False)
+    H = robot.hand_pose()
+    H[:3, 3] -= s.retreat * H[:3, 2]
+    robot.move_to(H, s.retreat_steps, scene)
+    _robot_object_collisions(scene, True)
+    steps += s.release_steps + s.retreat_steps
+    touched = False
+    for _ in range(s.wait_steps // 20):
+        scene.step(20)
+        touched = touched or bool(scene.touching_anchor(0.001))
+    steps += s.wait_steps
+    on_anchor = bool(scene.touching_anchor(0.001))
+    off_ground = not scene.touching(scene.table, -1, 0.001) and not scene.touching(scene.plane, -1, 0.001)
+    place = held and on_anchor and off_ground
+    kind = "success" if place else ("dropped" if not held else ("falls" if touched else "misses"))
+    return result(kind, place, strict=bool(place and strict_place(scene, category)), touched=touched or on_anchor,
+                  held=held, slip=float(slip), goal_error=float(goal_error), steps=int(steps), **arm)

@@ -1,0 +1,158 @@
+"""NDF plugin: the executed place (Overall_mp): oracle places carried along planned paths succeed, a goal
+inside the table is refused by the planner, the results' keys and counts, the eval hook's --executed flag.
+
+Oracle: the demos' own targets stand in for the models (``settings["oracle"]``); a demo's mug hangs with its
+mouth toward the robot, so the hand holding its rim can reach the pose.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import taxpose_ndf
+import taxpose_ndf.evaluate as E
+from taxpose_ndf.execute import EXECUTED_KINDS, PLAN_KINDS
+
+TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
+SMALL = ["--width", "320", "--height", "240"]
+TELEPORT_KEYS = ("grasp", "lift", "place", "place_strict", "penetration", "place_kind", "outcome", "T_place")
+
+
+@pytest.fixture(autouse=True)
+def _objects_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+
+
+def _settings(category="mug", executed=True):
+    return {"object": category, "pose": "upright", "trials": 0, "seed": 0, "grasp_model": None, "place_model": None,
+            "workers": 1, "render": None, "objects": None, "width": 320, "height": 240, "device": "cpu",
+            "precision": "fp32", "oracle": True, "executed": executed}
+
+
+def _run(settings: dict, trials: list[int]) -> tuple[list[dict], dict]:
+    E._init(settings)
+    try:
+        records = [E.run_trial(i) for i in trials]
+    finally:
+        E._state.pop("scene").close()
+    settings = {**settings, "trials": len(records)}
+    return records, E.summarize(records, settings)
+
+
+def _oracle_goal(monkeypatch, change):
+    """Replace the oracle's place goal (world object pose) with ``change(goal, rec)``."""
+    oracle = E.oracle_poses
+
+    def changed(rec, T_obj, H0):
+        T_grasp, T_place = oracle(rec, T_obj, H0)
+        return T_grasp, change(T_place @ T_obj, rec) @ np.linalg.inv(T_obj)
+
+    monkeypatch.setattr(E, "oracle_poses", changed)
+
+
+def _check_counts(r: dict) -> None:
+    n = r["trials"]
+    for key in ("place_mp", "overall_mp", "overall_mp_strict", "outcomes_mp", "failures_mp", "executed"):
+        assert key in r, key
+    assert set(r["outcomes_mp"]) == {"success", "no_grasp", *EXECUTED_KINDS}
+    assert sum(r["outcomes_mp"].values()) == n
+    assert sum(r["failures_mp"].values()) + r["outcomes_mp"]["success"] == n
+    assert r["outcomes_mp"]["success"] == round(r["overall_mp"] * n)
+    assert r["executed"]["attempted"] == n - r["outcomes_mp"]["no_grasp"]
+    assert r["overall_mp"] <= r["grasp"] and r["overall_mp_strict"] <= r["overall_mp"]
+
+
+def test_oracle_mug_places_are_carried_there_and_hang():
+    """Two seeded upright mugs, grasped, carried along planned paths to the demo pose,
+    released: they hang on the peg, where the frames put them; a trial run again gives the same record."""
+    records, r = _run(_settings(), [0, 2, 0])
+    again = records.pop()
+    r = E.summarize(records, {**_settings(), "trials": 2})
+    drop = lambda rec: {**rec, "seconds": 0, "executed": {**rec["executed"], "seconds": 0}}  # noqa: E731
+    assert drop(again) == drop(records[0])  # seeded and step-based: the same trial replays exactly
+    for rec in records:
+        mp = rec["executed"]
+        assert rec["grasp"] and rec["place"], rec  # the teleport is unchanged
+        assert mp["plan"]["status"] == "success" and mp["plan"]["checks"] > 0
+        assert mp["kind"] == "success" and mp["strict"] and rec["outcome_mp"] == "success", mp
+        assert mp["goal_error"] < 0.01  # the object was let go where it was meant to be (m + 0.1 rad)
+        assert mp["hold"] == "constraint" and mp["slip"] < 0.02 and mp["steps"] > 960
+    assert r["place_mp"] == r["overall_mp"] == r["overall_mp_strict"] == 1.0
+    _check_counts(r)
+
+
+def test_oracle_bowl_demo_target_is_executed():
+    """The bowl's own demo target (upright on the slab, the hand above the rim) is in reach as it is."""
+    records, r = _run(_settings("bowl"), [0])
+    assert records[0]["executed"]["kind"] == "success", records[0]["executed"]
+    assert r["overall_mp"] == 1.0
+
+
+def test_a_goal_inside_the_table_is_refused_and_the_teleport_is_unchanged(monkeypatch):
+    """The goal 20 cm below the demo's (below the rack, inside the table): goal_in_collision, nothing moves;
+    the teleported place's figures are the same with and without the executed place."""
+    down = np.eye(4)
+    down[2, 3] = -0.20
+    _oracle_goal(monkeypatch, lambda goal, rec: down @ goal)
+    (rec,), r = _run(_settings(), [0])
+    mp = rec["executed"]
+    assert mp["kind"] == "goal_in_collision" and mp["kind"] in PLAN_KINDS
+    assert mp["plan"]["goal_depth"] > 0.02 and mp["steps"] == 0 and not mp["place"]
+    assert rec["outcome_mp"] == "goal_in_collision" and r["failures_mp"]["goal_in_collision"] == 1
+    assert r["place_mp"] == r["overall_mp"] == 0.0
+    _check_counts(r)
+    (plain,), r_off = _run(_settings(executed=False), [0])
+    assert {k: plain[k] for k in TELEPORT_KEYS} == {k: rec[k] for k in TELEPORT_KEYS}
+    assert "executed" not in plain and r_off["place_mp"] is None and r_off["overall_mp"] is None
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.model.taxpose import TAXPose
+
+    folder = tmp_path_factory.mktemp("models")
+    cfg = apply_overrides(Config(), TINY)
+    torch.manual_seed(0)
+    state = TAXPose(cfg.model).state_dict()
+    return {task: save_checkpoint(folder / f"{task}.pt", {"task": task, "goal_names": [], "config": cfg.to_dict(),
+                                                          "model": state, "step": 0})
+            for task in ("ndf.mug_grasp", "ndf.mug_place")}
+
+
+def _invoke(models, out, *extra):
+    """``taxpose eval ndf ...`` through the real CLI."""
+    from taxpose_cli.cli import app
+    from taxpose_cli.plugins import register, unregister
+
+    register(taxpose_ndf.plugin)
+    try:
+        return CliRunner().invoke(app, ["eval", "ndf", "--object", "mug", "--trials", "1", "--seed", "3",
+                                        "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
+                                        str(models["ndf.mug_place"]), "-o", str(out), "--device", "cpu",
+                                        "--precision", "fp32", *SMALL, *extra])
+    finally:
+        unregister("ndf")
+
+
+def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
+    out = tmp_path / "r.json"
+    result = _invoke(models, out)  # --executed is the default
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    _check_counts(r)
+    assert r["settings"]["executed"] is True and r["settings"]["hold"] == "constraint"
+    assert "overall_mp" in result.output
+    result = _invoke(models, out, "--no-executed")
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    assert r["place_mp"] is None and r["overall_mp"] is None and "executed" not in r["per_trial"][0]
+    assert "overall_mp: -" in result.output
+    result = _invoke(models, tmp_path / "bad.json", "--hold", "glue")
+    assert result.exit_code == 2 and "--hold" in result.output and not (tmp_path / "bad.json").exists()
