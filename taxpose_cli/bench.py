@@ -1,12 +1,15 @@
 """Benchmark of the TAX-Pose network on this machine: ``python -m taxpose_cli.bench``.
 
-Times, per precision, one training step (forward + ``taxpose_loss`` + backward + fused Adam step;
-median of ``--repeats`` after 2 warm-ups) and the single-pair inference latency (eval mode,
-``torch.inference_mode()``, batch 1; median of ≥ 20 runs after warm-up), on a realistic pair:
-points on the surfaces of two different random shapes and a random ground-truth cross-pose.
-Accuracy check: with the same weights and inputs, each precision's T_ab must be within 1° and
-5 mm of fp32's. The last line is ``bench: train_step_s=… infer_ms=… peak_rss_mb=…`` for the
-fastest precision whose check passes.
+Per precision: one training step (forward + ``taxpose_loss`` + backward + fused Adam; median of
+``--repeats`` after 2 warm-ups) and single-pair inference latency (eval, ``inference_mode``,
+batch 1; median of ≥ 20 runs; the precisions take turns, so load from other processes hits them
+alike), on points sampled on two different random shapes with a random ground-truth cross-pose.
+Accuracy check: with the same weights and inputs, T_ab must be within
+1° and 5 mm of fp32's. A fresh network predicts near-constant correspondences (an ill-posed SVD,
+noise), so the check first fits it a few steps on the check pairs and recalibrates BatchNorm
+statistics; its error to the ground truth is printed to show the predictions are well-posed.
+The last line, ``bench: train_step_s=… infer_ms=… peak_rss_mb=…``, is for the fastest precision
+(by training step) that passes; peak RSS is the process's ``ru_maxrss``.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import copy
 import math
+import os
 import platform
 import resource
 import statistics
@@ -23,19 +27,18 @@ import torch
 
 from taxpose_cli.losses import LossConfig, taxpose_loss
 from taxpose_cli.model.taxpose import ModelConfig, TAXPose, precision_context
-from taxpose_cli.se3 import make_transform, random_rotation, rotation_error_deg, transform_points, translation_error
+from taxpose_cli.se3 import make_transform, random_rotation, transform_points, translation_error
 
 MAX_DEG, MAX_M = 1.0, 0.005
 
 
 def _surface(kind: str, n: int, size: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-    """n points (n, 3) on an ellipsoid (``kind="ellipsoid"``) or a box surface of half-sizes ``size``."""
+    """n points (n, 3) on an ellipsoid or a box surface (``kind`` "box") of half-sizes ``size``."""
     if kind == "ellipsoid":
         v = torch.randn(n, 3, generator=g)
         return v / v.norm(dim=-1, keepdim=True) * size
-    u = torch.rand(n, 3, generator=g) * 2 - 1  # a box: push one random coordinate onto a face
-    face = torch.randint(0, 3, (n,), generator=g)
-    u[torch.arange(n), face] = torch.sign(u[torch.arange(n), face] + 1e-9)
+    u, face = torch.rand(n, 3, generator=g) * 2 - 1, torch.randint(0, 3, (n,), generator=g)
+    u[torch.arange(n), face] = torch.sign(u[torch.arange(n), face] + 1e-9)  # onto a face
     return u * size
 
 
@@ -55,120 +58,146 @@ def make_pairs(batch: int, points: int, seed: int = 0):
     return torch.stack(P_a), torch.stack(P_b), torch.stack(T_gt)
 
 
-def time_train(model: TAXPose, precision: str, P_a, P_b, T_gt, repeats: int) -> float:
-    model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
-    cfg = LossConfig()
+def train_step(model: TAXPose, precision: str, P_a, P_b, T_gt):
+    """A closure running one training step of ``model`` (its own fused Adam) in ``precision``."""
+    opt, cfg = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True), LossConfig()
 
     def step():
+        model.train()
         with precision_context("cpu", precision):
-            pred = model(P_a, P_b)
-            loss = taxpose_loss(pred, T_gt, P_a, P_b, cfg).total
+            loss = taxpose_loss(model(P_a, P_b), T_gt, P_a, P_b, cfg).total
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
+    return step
 
-    times = []
-    for i in range(2 + repeats):
-        t0 = time.perf_counter()
-        step()
-        if i >= 2:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+
+def interleaved_times(fns: dict, warmup: int, runs: int) -> dict:
+    """Seconds per call of each function, the functions taking turns (fair under varying load)."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {k: [] for k in fns}
+    for _ in range(runs):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return times
 
 
 def predict(model: TAXPose, precision: str, P_a, P_b) -> torch.Tensor:
     with torch.inference_mode(), precision_context("cpu", precision):
-        return model(P_a, P_b).T_ab
+        return model(P_a, P_b).T_ab.float()
 
 
-def time_infer(model: TAXPose, precision: str, P_a, P_b, runs: int) -> float:
+def rotation_gap_deg(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
+    """Angle (deg) of R1ᵀ R2 via atan2 (accurate for tiny angles, unlike arccos of the trace)."""
+    R = R1.double().transpose(-1, -2) @ R2.double()
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = R - R.transpose(-1, -2)
+    sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1).norm(dim=-1) / 2
+    return torch.rad2deg(torch.atan2(sin, cos))
+
+
+def fit_for_check(model: TAXPose, P_a, P_b, T_gt, steps: int) -> None:
+    """A few bf16 training steps on the check pairs, then BatchNorm running statistics recomputed."""
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(steps):
+        with precision_context("cpu", "bf16"):
+            loss = taxpose_loss(model(P_a, P_b), T_gt, P_a, P_b, LossConfig()).total
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.momentum = 1.0  # running statistics := those of the check pairs
+    with torch.no_grad():
+        model(P_a, P_b)
+    for bn, m in zip(bns, momenta):
+        bn.momentum = m
     model.eval()
-    for _ in range(3):
-        predict(model, precision, P_a, P_b)
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        predict(model, precision, P_a, P_b)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
 
 
 def accuracy(model: TAXPose, precision: str, P_a, P_b) -> tuple[float, float]:
-    """Worst rotation (deg) and translation (m) gap over the pairs between this precision's T_ab and fp32's."""
-    model.eval()
-    ref, got = predict(model, "fp32", P_a, P_b), predict(model, precision, P_a, P_b)
-    deg = rotation_error_deg(got[:, :3, :3].double(), ref[:, :3, :3].double()).max().item()
-    return deg, translation_error(got[:, :3, 3], ref[:, :3, 3]).max().item()
+    """Worst rotation (deg) and translation (m) gap between this precision's T_ab and fp32's."""
+    ref, got = predict(model.eval(), "fp32", P_a, P_b), predict(model, precision, P_a, P_b)
+    return (rotation_gap_deg(got[:, :3, :3], ref[:, :3, :3]).max().item(),
+            translation_error(got[:, :3, 3], ref[:, :3, 3]).max().item())
 
 
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
 
 
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+def peak_rss_mb() -> float:  # Linux reports KiB
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taxpose_cli.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--points", type=int, default=1024)
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=5)
+    for name, default in (("--points", 1024), ("--batch", 8), ("--repeats", 5), ("--threads", 2)):
+        ap.add_argument(name, type=int, default=default)
     ap.add_argument("--precisions", default="fp32,bf16")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fit-steps", type=int, default=12, help="training steps before the accuracy check")
     ap.add_argument("--quick", action="store_true", help="256 points, batch 2, 2 repeats, 20 runs")
     args = ap.parse_args(argv)
     if args.quick:
         args.points, args.batch, args.repeats = 256, 2, 2
-    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
     torch.set_num_threads(args.threads)
-    print(f"machine: {cpu_model()}; torch {torch.__version__}; threads {torch.get_num_threads()}; "
-          f"points {args.points}, batch {args.batch}, repeats {args.repeats}")
+    print(f"machine: {cpu_model()} ({os.cpu_count()} CPUs); torch {torch.__version__}; "
+          f"threads {torch.get_num_threads()}; points {args.points}, batch {args.batch}, repeats {args.repeats}")
 
     torch.manual_seed(0)
     model = TAXPose(ModelConfig())
     init = copy.deepcopy(model.state_dict())
     P_a, P_b, T_gt = make_pairs(args.batch, args.points)
-    q_a, q_b, _ = make_pairs(4, args.points, seed=1)  # the accuracy-check pairs
-    rows = []
-    for prec in precisions:
-        model.load_state_dict(init)  # same weights for every precision
-        deg, m = accuracy(model, prec, q_a, q_b)
-        ok = math.isfinite(deg) and deg <= MAX_DEG and m <= MAX_M
-        train_s = time_train(model, prec, P_a, P_b, T_gt, args.repeats)
-        infer_ms = time_infer(model, prec, P_a[:1], P_b[:1], max(20, args.repeats))
-        rows.append((prec, train_s, infer_ms, deg, m, ok, peak_rss_mb()))
-
-    headers = ("precision", "train step (s)", "infer (ms)", "Δrot vs fp32 (°)", "Δt vs fp32 (mm)", "accuracy", "peak RSS (MB)")
-    cells = [(p, f"{t:.3f}", f"{i:.1f}", f"{d:.4f}", f"{m * 1e3:.3f}", "ok" if ok else "FAIL", f"{r:.0f}")
-             for p, t, i, d, m, ok, r in rows]
+    q_a, q_b, q_T = make_pairs(2, args.points, seed=1)  # the accuracy-check pairs
+    fit_for_check(model, q_a, q_b, q_T, args.fit_steps)
+    fitted = copy.deepcopy(model.state_dict())
+    T_ref = predict(model, "fp32", q_a, q_b)
+    print(f"accuracy check: {args.fit_steps} bf16 fit steps on 2 pairs; fp32 prediction vs ground truth "
+          f"{rotation_gap_deg(T_ref[:, :3, :3], q_T[:, :3, :3]).max():.1f}°, "
+          f"{translation_error(T_ref[:, :3, 3], q_T[:, :3, 3]).max() * 1e3:.1f} mm (worst pair)")
+    precs = [p.strip() for p in args.precisions.split(",") if p.strip()]
+    models, rows = {}, []
+    for prec in precs:
+        model.load_state_dict(fitted)  # same weights for every precision
+        rows.append(accuracy(model, prec, q_a, q_b))
+        models[prec] = TAXPose(ModelConfig())
+        models[prec].load_state_dict(init)
+    train = interleaved_times({p: train_step(models[p], p, P_a, P_b, T_gt) for p in precs}, 2, args.repeats)
+    infer = interleaved_times({p: (lambda m=models[p], p=p: predict(m.eval(), p, P_a[:1], P_b[:1]))
+                               for p in precs}, 3, max(20, args.repeats))
+    rows = [(p, train[p], [t * 1e3 for t in infer[p]], deg, m, math.isfinite(deg) and deg <= MAX_DEG and m <= MAX_M)
+            for p, (deg, m) in zip(precs, rows)]
+    med = statistics.median
+    headers = ("precision", "train step (s)", "infer (ms)", "Δrot vs fp32 (°)", "Δt vs fp32 (mm)", "accuracy")
+    cells = [(p, f"{med(t):.3f} (min {min(t):.3f})", f"{med(i):.1f} (min {min(i):.1f})", f"{d:.4f}",
+              f"{m * 1e3:.3f}", "ok" if ok else "FAIL") for p, t, i, d, m, ok in rows]
     try:
         from rich.console import Console
         from rich.table import Table
-
-        table = Table(title=f"TAX-Pose, {args.points} points, batch {args.batch}")
-        for h in headers:
-            table.add_column(h, justify="right")
+        table = Table(*headers, title=f"TAX-Pose, {args.points} points, batch {args.batch} (train), 1 (infer)")
         for c in cells:
             table.add_row(*c)
-        Console().print(table)
+        Console(width=max(120, Console().width)).print(table)
     except ImportError:
         for line in (headers, *cells):
             print(" | ".join(f"{c:>16}" for c in line))
-    passing = [r for r in rows if r[5]]
+    print(f"peak RSS {peak_rss_mb():.0f} MB; medians of the interleaved runs (min in brackets)")
+    passing = sorted((r for r in rows if r[5]), key=lambda r: med(r[1]))
     if not passing:
         print("bench: no precision passed the accuracy check")
         return 1
-    best = min(passing, key=lambda r: r[1])
-    print(f"bench: train_step_s={best[1]:.3f} infer_ms={best[2]:.1f} peak_rss_mb={peak_rss_mb():.0f}")
+    print(f"bench: train_step_s={med(passing[0][1]):.3f} infer_ms={med(passing[0][2]):.1f} "
+          f"peak_rss_mb={peak_rss_mb():.0f}")
     return 0
 
 

@@ -12,6 +12,21 @@ and since BN is a per-channel affine map followed by a monotone ReLU, ``max_j`` 
 the max over neighbours of ``relu(s (a_j + b_i) + c)`` is ``relu(s (max_j a_j + b_i) + c)`` where
 s > 0, with min_j where s < 0. The result equals conv + BN + ReLU + max exactly, without the
 2C-wide edge tensor or its matmul.
+
+How the pieces are computed (all exact rearrangements, checked by tests/test_model_parity.py):
+
+- edge statistics: one autograd function (:class:`_EdgeMoments`) with a hand-written backward;
+  the neighbour sums ``Σ_{j∈N(i)} a_j`` and their transpose ``Σ_{i: j∈N(i)} b_i`` are sparse
+  CSR matmuls (MKL), the transposed adjacency is built once per graph;
+- which neighbour attains the max: each value of ``s·a`` is widened (bf16 -> fp32, fp32 -> fp64)
+  and the point's index is written into the freed low mantissa bits; the max over neighbours of
+  these keys is one sparse CSR matmul with ``reduce="amax"`` on the adjacency (no (B·N·k, C)
+  tensor; ``max(dim)`` with indices over a gathered tensor is ~10-20× slower on CPUs) and yields
+  both the extreme value and its neighbour's index (:class:`_NeighbourExtreme`); the gradient is
+  scattered back to the chosen neighbours, so only (B, N, C) tensors carry gradients. Where
+  denormals are flushed to zero (the packed ±0 are denormals) an integer-key running max is used;
+- the first layer (3 input channels) runs in fp32 even under autocast: its matmul is negligible,
+  and ``a_j + b_i`` cancels most where neighbour offsets are small next to positions.
 """
 
 from __future__ import annotations
@@ -24,6 +39,17 @@ from torch import nn
 import torch.nn.functional as F
 
 
+def compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype matmuls run in here: autocast's lower precision when it is on, else x's dtype."""
+    if torch.is_autocast_enabled(x.device.type):
+        return torch.get_autocast_dtype(x.device.type)
+    return x.dtype
+
+
+# --------------------------------------------------------------------------------------------
+# The graph.
+
+
 class NeighbourGraph(NamedTuple):
     """The static k-NN graph of a batch of clouds, shared by every EdgeConv layer."""
 
@@ -31,36 +57,245 @@ class NeighbourGraph(NamedTuple):
     flat: torch.Tensor  # (B·N·k,) the same indices into the flattened (B·N) points
     adj: torch.Tensor  # (B·N, B·N) sparse CSR adjacency, row i has ones at i's neighbours
     indeg: torch.Tensor  # (B, N, 1) how many neighbourhoods each point belongs to
+    adj_t: torch.Tensor | None = None  # adjᵀ as sparse CSR (for backward passes); None in inference
 
     @property
     def k(self) -> int:
         return self.idx.shape[-1]
 
 
+_KNN_BLOCK = 16  # candidate blocks of the k-NN pre-selection
+
+
 def knn(points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices (B, N, k) of each point's k nearest neighbours in xyz, itself included."""
-    with torch.autocast(device_type=points.device.type, enabled=False):
-        p = points.float()
-        d2 = torch.cdist(p, p)  # (B, N, N)
-        return d2.topk(k, dim=-1, largest=False).indices
+    """Indices (B, N, k) of each point's k nearest neighbours in xyz, itself included (unordered).
 
-
-def build_graph(points: torch.Tensor, k: int) -> NeighbourGraph:
+    One cloud at a time (an (N, N) block of distances, not (B, N, N)). Exact two-stage selection:
+    each row of distances is cut into blocks of ``_KNN_BLOCK``; the k blocks with the smallest
+    minima contain k nearest neighbours (a block holding one of them has its minimum among the k
+    smallest block minima), so the final top-k runs over k·block candidates instead of all N
+    points (``topk`` dominates the cost of the graph).
+    """
     B, N, _ = points.shape
-    idx = knn(points, k)  # (B, N, k)
-    rows = torch.arange(B * N + 1, device=points.device) * k  # CSR row pointers: k entries a row
-    cols = (idx + (torch.arange(B, device=points.device) * N).view(B, 1, 1)).reshape(-1)
+    G = _KNN_BLOCK
+    out = torch.empty(B, N, k, dtype=torch.long, device=points.device)
+    with torch.autocast(device_type=points.device.type, enabled=False):
+        p = points.to(torch.promote_types(points.dtype, torch.float32))
+        for i in range(B):
+            d = torch.cdist(p[i], p[i])  # (N, N)
+            if N % G or N // G < 2 * k:
+                out[i] = d.topk(k, dim=-1, largest=False, sorted=False).indices
+                continue
+            block_min = d.view(N, N // G, G).amin(dim=-1)  # (N, N/G)
+            blocks = block_min.topk(k, dim=-1, largest=False, sorted=False).indices  # (N, k)
+            cand = (blocks.unsqueeze(-1) * G + torch.arange(G, device=d.device)).view(N, k * G)
+            pick = d.gather(-1, cand).topk(k, dim=-1, largest=False, sorted=False).indices
+            torch.gather(cand, -1, pick, out=out[i])
+    return out
+
+
+def _csr(rows: torch.Tensor, cols: torch.Tensor, n: int, device) -> torch.Tensor:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-        adj = torch.sparse_csr_tensor(rows, cols, torch.ones(B * N * k, device=points.device), (B * N, B * N))
-    indeg = torch.zeros(B * N, device=points.device).index_add_(0, cols, torch.ones_like(cols, dtype=torch.float))
-    return NeighbourGraph(idx, cols, adj, indeg.view(B, N, 1))
+        return torch.sparse_csr_tensor(rows, cols, torch.ones(cols.numel(), device=device), (n, n))
+
+
+def build_graph(points: torch.Tensor, k: int, transpose: bool | None = None) -> NeighbourGraph:
+    """The k-NN graph of ``points`` (B, N, 3); ``transpose`` (default: whether grad is enabled)
+    also builds adjᵀ, which the backward pass of the edge statistics needs."""
+    B, N, _ = points.shape
+    dev = points.device
+    idx = knn(points, k)  # (B, N, k)
+    cols = (idx + (torch.arange(B, device=dev) * N).view(B, 1, 1)).reshape(-1)
+    rows = torch.arange(B * N + 1, device=dev) * k  # CSR row pointers: k entries a row
+    adj = _csr(rows, cols, B * N, dev)
+    counts = torch.bincount(cols, minlength=B * N)
+    if transpose is None:
+        transpose = torch.is_grad_enabled()
+    adj_t = None
+    if transpose:
+        order = torch.argsort(cols, stable=True)  # edges grouped by their neighbour j
+        crow = torch.zeros(B * N + 1, dtype=torch.long, device=dev)
+        torch.cumsum(counts, 0, out=crow[1:])
+        adj_t = _csr(crow, torch.div(order, k, rounding_mode="floor"), B * N, dev)
+    return NeighbourGraph(idx, cols, adj, counts.to(torch.float32).view(B, N, 1), adj_t)
 
 
 def gather_neighbours(x: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
     """x (B, N, C) -> neighbour features (B, N, k, C) (row copies, far faster than torch.gather)."""
     B, N, C = x.shape
     return x.reshape(B * N, C).index_select(0, graph.flat).view(B, N, graph.k, C)
+
+
+# --------------------------------------------------------------------------------------------
+# Fused EdgeConv.
+
+
+class _EdgeMoments(torch.autograd.Function):
+    """Σ z and Σ z² (C,) over all edges z_ij = a_j + b_i, in fp32, with a hand-written backward.
+
+    Σ z = Σ_j indeg_j a_j + k Σ_i b_i;  Σ z² = Σ_j indeg_j a_j² + 2 Σ_i b_i (adj a)_i + k Σ_i b_i².
+    """
+
+    @staticmethod
+    def forward(ctx, a, b, adj, adj_t, indeg, k: int):
+        BN, C = a.shape
+        acc = torch.promote_types(a.dtype, torch.float32)
+        af, bf = a.to(acc), b.to(acc)
+        w = indeg.view(1, BN).to(acc)
+        s1 = adj.to(acc) @ af  # (BN, C): Σ_{j∈N(i)} a_j
+        sum_z = (w @ af).view(C) + k * bf.sum(0)
+        sum_z2 = (w @ (af * af)).view(C) + 2 * (bf * s1).sum(0) + k * (bf * bf).sum(0)
+        ctx.save_for_backward(af, bf, s1, w)
+        ctx.adj_t, ctx.k, ctx.dtypes = adj_t, k, (a.dtype, b.dtype)
+        return sum_z, sum_z2
+
+    @staticmethod
+    def backward(ctx, g1, g2):
+        af, bf, s1, w = ctx.saved_tensors
+        k = ctx.k
+        if ctx.adj_t is None:
+            raise RuntimeError("EdgeConv backward needs the graph's transposed adjacency "
+                               "(build_graph(..., transpose=True))")
+        g1, g2 = g1.view(1, -1), g2.view(1, -1)
+        ga = w.view(-1, 1) * (g1 + 2 * g2 * af) + (2 * g2) * (ctx.adj_t.to(bf.dtype) @ bf)  # ∂/∂a_j
+        gb = k * g1 + (2 * g2) * (s1 + k * bf)  # ∂/∂b_i
+        return ga.to(ctx.dtypes[0]), gb.to(ctx.dtypes[1]), None, None, None, None
+
+
+def _order_keys(v: torch.Tensor) -> torch.Tensor:
+    """Integer keys (B·N, C) of v (B, N, C) that order like v, with the point index in the low bits.
+
+    bf16 values: int32 keys ``bits·2^16 + index`` (index < 2^16); fp16/fp32: int64 keys
+    ``bits·2^32 + index`` (of the value widened to fp32). Sign-magnitude float bits become
+    two's-complement order by flipping the magnitude bits of negative values (an involution:
+    :func:`_key_values` undoes it). The fallback of :func:`_neighbour_max` when denormals are flushed.
+    """
+    B, N, C = v.shape
+    if v.dtype == torch.bfloat16 and N <= (1 << 16):
+        bits = v.float().view(torch.int32)  # the 16-bit pattern in the high half, zeros below
+        bits = bits ^ ((bits >> 31) & 0x7FFF0000)
+        pos = torch.arange(N, dtype=torch.int32, device=v.device).view(1, N, 1)
+        return (bits | pos).view(B * N, C)
+    bits = v.float().view(torch.int32)
+    bits = (bits ^ ((bits >> 31) & 0x7FFFFFFF)).to(torch.int64)
+    pos = torch.arange(N, dtype=torch.int64, device=v.device).view(1, N, 1)
+    return ((bits << 32) | pos).view(B * N, C)
+
+
+def _key_values(best: torch.Tensor) -> torch.Tensor:
+    """The fp32 values encoded in keys from :func:`_order_keys`."""
+    if best.dtype == torch.int32:
+        bits = best & -65536
+        return (bits ^ ((bits >> 31) & 0x7FFF0000)).view(torch.float32)
+    bits = (best >> 32).to(torch.int32)
+    return (bits ^ ((bits >> 31) & 0x7FFFFFFF)).view(torch.float32)
+
+
+def _key_index(best: torch.Tensor) -> torch.Tensor:
+    return (best & (0xFFFF if best.dtype == torch.int32 else 0xFFFFFFFF)).long()
+
+
+_GROUP_BYTES = 4 << 20  # neighbour keys gathered per step of the running max (a few MB: cache-sized)
+
+
+def _neighbour_max_keys(keys: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
+    """keys (B·N, C) -> (B·N, C): per point and channel, the largest key over its k neighbours."""
+    BN, C = keys.shape
+    k = graph.k
+    # a running max over groups of g neighbours: buffers of g·B·N·C keys, never a (B·N·k, C) block
+    g = max(1, min(k, _GROUP_BYTES // max(1, keys.numel() * keys.element_size())))
+    by_rank = graph.flat.view(BN, k).t().contiguous()  # (k, B·N): the j-th neighbour of every point
+    best = torch.empty_like(keys)
+    buf = keys.new_empty(g, BN, C)
+    part = torch.empty_like(keys) if g > 1 else None
+    for j in range(0, k, g):
+        n = min(g, k - j)
+        blk = buf[:n]
+        torch.index_select(keys, 0, by_rank[j:j + n].reshape(-1), out=blk.view(n * BN, C))
+        if j == 0:
+            torch.amax(blk, dim=0, out=best) if n > 1 else best.copy_(blk[0])
+        elif n > 1:
+            torch.amax(blk, dim=0, out=part)
+            torch.maximum(best, part, out=best)
+        else:
+            torch.maximum(best, blk[0], out=best)
+    return best
+
+
+def _denormals_kept() -> bool:
+    """False when denormals are flushed to zero (``torch.set_flush_denormal(True)``)."""
+    return bool(torch.tensor([1e-40]).mul_(1.0).item() != 0.0)
+
+
+def _float_keys(v: torch.Tensor) -> torch.Tensor:
+    """Floats (B·N, C) that order like v (B, N, C) and carry the point index in their low bits.
+
+    A bf16 value widened to fp32 has 16 zero mantissa bits, an fp32 value widened to fp64 has 29:
+    the index goes there. It perturbs a value by less than one of its own ulps, so distinct values
+    keep their order (ties go to one of the tied points), and the value is recovered exactly by
+    clearing those bits. ±0 become denormals, which compare correctly unless denormals are flushed.
+    """
+    B, N, C = v.shape
+    if v.dtype == torch.bfloat16 and N <= (1 << 16):
+        pos = torch.arange(N, dtype=torch.int32, device=v.device).view(1, N, 1)
+        return (v.float().view(torch.int32) | pos).view(torch.float32).view(B * N, C)
+    pos = torch.arange(N, dtype=torch.int64, device=v.device).view(1, N, 1)
+    return (v.double().view(torch.int64) | pos).view(torch.float64).view(B * N, C)
+
+
+def _float_key_value_index(best: torch.Tensor):
+    """(values, point indices) encoded in keys from :func:`_float_keys`."""
+    if best.dtype == torch.float32:
+        bits = best.view(torch.int32)
+        return (bits & -65536).view(torch.float32), (bits & 0xFFFF).long()
+    bits = best.view(torch.int64)
+    low = (1 << 29) - 1
+    return (bits & ~low).view(torch.float64), (bits & low)
+
+
+def _neighbour_max(v: torch.Tensor, graph: NeighbourGraph, need_index: bool):
+    """Per point and channel, the largest v (B, N, C) over the point's neighbours, and (if asked)
+    the neighbour's point index (B, N, C): one sparse CSR max-reduction (``reduce="amax"``) over
+    the packed keys of :func:`_float_keys`, or the integer-key running max where denormals are
+    flushed to zero."""
+    if v.dtype not in (torch.bfloat16, torch.float16, torch.float32):  # e.g. fp64: a plain gathered max
+        best, j = gather_neighbours(v, graph).max(dim=2)
+        return best, (torch.gather(graph.idx, 2, j) if need_index else None)
+    if _denormals_kept():
+        keys = _float_keys(v)
+        adj = graph.adj if keys.dtype == graph.adj.dtype else graph.adj.to(keys.dtype)
+        value, index = _float_key_value_index(torch.sparse.mm(adj, keys, reduce="amax"))
+    else:
+        best = _neighbour_max_keys(_order_keys(v), graph)
+        value, index = _key_values(best), (_key_index(best) if need_index else None)
+    return value.view(v.shape).to(v.dtype), (index.view(v.shape) if need_index else None)
+
+
+@torch.no_grad()
+def argmax_neighbour(v: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
+    """For v (B, N, C): the point index (B, N, C) of each point's neighbour with the largest v per channel."""
+    return _neighbour_max(v, graph, need_index=True)[1]
+
+
+class _NeighbourExtreme(torch.autograd.Function):
+    """a (B, N, C), sign (C,) of ±1 -> e (B, N, C), e_ic = a_jc for the neighbour j of i that
+    maximises sign_c · a_jc: the max over neighbours where sign > 0, the min where sign < 0.
+    The value comes out of the winning key itself (no gather); the gradient goes to that a_jc."""
+
+    @staticmethod
+    def forward(ctx, a, sign, graph):
+        with torch.no_grad():
+            s = sign.to(a.dtype)
+            value, nbr = _neighbour_max(a * s, graph, need_index=ctx.needs_input_grad[0])
+            if nbr is not None:
+                ctx.save_for_backward(nbr)
+            return value * s  # exact: a value times ±1
+
+    @staticmethod
+    def backward(ctx, grad):
+        (nbr,) = ctx.saved_tensors
+        return torch.zeros(nbr.shape, dtype=grad.dtype, device=grad.device).scatter_add_(1, nbr, grad), None, None
 
 
 class EdgeConv(nn.Module):
@@ -75,38 +310,44 @@ class EdgeConv(nn.Module):
     def _edge_stats(self, a: torch.Tensor, b: torch.Tensor, graph: NeighbourGraph):
         """Mean and (biased) variance (C,) of z_ij = a_j + b_i over all B·N·k edges, in fp32."""
         B, N, C = a.shape
-        k = graph.k
-        af, bf = a.float(), b.float()
+        count = B * N * graph.k
         with torch.autocast(device_type=a.device.type, enabled=False):
-            s1 = (graph.adj @ af.reshape(B * N, C)).reshape(B, N, C)  # Σ_{j∈N(i)} a_j
-        count = B * N * k
-        mean = ((graph.indeg * af).sum(dim=(0, 1)) + k * bf.sum(dim=(0, 1))) / count
-        ez2 = ((graph.indeg * af * af).sum(dim=(0, 1)) + 2 * (bf * s1).sum(dim=(0, 1))
-               + k * (bf * bf).sum(dim=(0, 1))) / count
-        return mean, (ez2 - mean * mean).clamp_min(0.0), count
+            s1, s2 = _EdgeMoments.apply(a.reshape(B * N, C), b.reshape(B * N, C), graph.adj,
+                                        graph.adj_t, graph.indeg, graph.k)
+            mean = s1 / count
+            return mean, (s2 / count - mean * mean).clamp_min(0.0), count
 
     def forward(self, x: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
+        out_dtype = compute_dtype(x)
+        # the first layer (xyz input) in fp32 whatever the autocast: see the module docstring
+        dt = torch.promote_types(out_dtype, torch.float32) if x.shape[-1] <= 3 else out_dtype
         # W [x_j − x_i; x_i] = a_j + b_i with a = W_nbr x, b = (W_ctr − W_nbr) x
-        a = self.w_nbr(x)  # (B, N, C)
-        b = self.w_ctr(x) - a  # (B, N, C)
-        bn = self.bn
-        if self.training or not bn.track_running_stats:
-            mean, var, count = self._edge_stats(a, b, graph)
-            if self.training and bn.track_running_stats:
-                with torch.no_grad():
-                    bn.running_mean.lerp_(mean.detach(), bn.momentum)
-                    bn.running_var.lerp_(var.detach() * count / max(count - 1, 1), bn.momentum)
-                    bn.num_batches_tracked += 1
-        else:
-            mean, var = bn.running_mean, bn.running_var
-        scale = bn.weight / torch.sqrt(var + bn.eps)  # (C,)
-        shift = bn.bias - scale * mean
-        with torch.no_grad():  # which neighbour attains max_j (scale > 0) or min_j (scale < 0)
-            sign = torch.where(scale >= 0, 1.0, -1.0).to(a.dtype)
-            pick = (gather_neighbours(a, graph) * sign).max(dim=2).indices  # (B, N, C) in [0, k)
-            nbr = torch.gather(graph.idx, 2, pick)  # (B, N, C) point index per channel
-        extreme = torch.gather(a, 1, nbr)  # (B, N, C): a at the chosen neighbour, with gradient
-        return F.relu((extreme + b) * scale.to(a.dtype) + shift.to(a.dtype))
+        w_a, w_b = self.w_nbr.weight.to(dt), (self.w_ctr.weight - self.w_nbr.weight).to(dt)
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            xd = x.to(dt)
+            a, b = F.linear(xd, w_a), F.linear(xd, w_b)  # (B, N, C) each
+            bn = self.bn
+            if self.training or not bn.track_running_stats:
+                mean, var, count = self._edge_stats(a, b, graph)
+                if self.training and bn.track_running_stats:
+                    with torch.no_grad():
+                        m = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked + 1)
+                        bn.running_mean.lerp_(mean.detach(), m)
+                        bn.running_var.lerp_(var.detach() * count / max(count - 1, 1), m)
+                        bn.num_batches_tracked += 1
+            else:
+                mean, var = bn.running_mean, bn.running_var
+            scale = bn.weight / torch.sqrt(var + bn.eps)  # (C,)
+            shift = bn.bias - scale * mean
+            # a at the neighbour attaining max_j (scale > 0) or min_j (scale < 0), per channel
+            sign = torch.where(scale.detach() >= 0, 1.0, -1.0)
+            extreme = _NeighbourExtreme.apply(a, sign, graph)  # (B, N, C), gradient to the chosen a_j
+            y = torch.addcmul(shift.to(dt), extreme + b, scale.to(dt))
+            return F.relu_(y).to(out_dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# Pointwise layers.
 
 
 class PointBN(nn.BatchNorm1d):
@@ -117,12 +358,36 @@ class PointBN(nn.BatchNorm1d):
         return super().forward(x.reshape(B * N, C)).reshape(B, N, C)
 
 
-def pointwise_mlp(widths: list[int]) -> nn.Sequential:
+def _folded(lin: nn.Linear, bn: nn.BatchNorm1d):
+    """Weight and bias of ``bn(lin(x))`` as one linear map (BN with running statistics)."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    bias = bn.bias - scale * bn.running_mean
+    if lin.bias is not None:
+        bias = bias + scale * lin.bias
+    return lin.weight * scale.unsqueeze(1), bias
+
+
+class PointwiseMLP(nn.Sequential):
+    """[Linear (no bias), PointBN, ReLU] × L on (B, N, C). In eval mode each BN is folded into its
+    Linear (one matmul + ReLU per layer)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mods = list(self)
+        for i in range(0, len(mods), 3):
+            lin, bn = mods[i], mods[i + 1]
+            if bn.training or not bn.track_running_stats:
+                x = F.relu_(bn(lin(x)))  # BN's backward does not need its output
+            else:
+                x = F.relu_(F.linear(x, *_folded(lin, bn)))
+        return x
+
+
+def pointwise_mlp(widths: list[int]) -> PointwiseMLP:
     """1×1 conv + BN + ReLU layers on (B, N, C) features: widths [c_in, c_1, ..., c_out]."""
     layers: list[nn.Module] = []
     for c_in, c_out in zip(widths[:-1], widths[1:]):
         layers += [nn.Linear(c_in, c_out, bias=False), PointBN(c_out), nn.ReLU()]
-    return nn.Sequential(*layers)
+    return PointwiseMLP(*layers)
 
 
 class DGCNN(nn.Module):

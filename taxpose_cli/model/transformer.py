@@ -8,6 +8,15 @@ Its output T(φ_A, φ_B) is added to the embedding: ψ_A = φ_A + T(φ_A, φ_B).
 The cross-attention's softmax(Q Kᵀ/√d_k), averaged over heads, is returned: these are the
 soft-correspondence weights w_ij of Eq. 11. All other attentions use the fused kernel
 (``scaled_dot_product_attention``), which never forms the weights.
+
+Speed notes. Q/K/V projections that read the same input run as one matmul on the concatenated
+weights (the parameters stay the separate ``q``, ``k``, ``v`` Linears); the cross-attention's
+1/√d_k is folded into the query projection; residual sums are written into the sublayer's fresh
+output instead of a new tensor. The explicit attention (:class:`_AttentionWithWeights`) works
+one (batch element, head) at a time, so each (N, M) block of scores stays cache-sized; its
+backward recomputes the probabilities instead of keeping a (B, H, N, M) tensor alive between
+the passes; the head average is accumulated in fp32, and its gradient joins the per-head one
+inside the same backward.
 """
 
 from __future__ import annotations
@@ -19,6 +28,62 @@ from torch import nn
 import torch.nn.functional as F
 
 
+class _AttentionWithWeights(torch.autograd.Function):
+    """softmax(q kᵀ) v per head, and the head-averaged probabilities (B, N, M) in fp32 (or q's dtype if wider).
+
+    q (B, H, N, d) is already scaled by 1/√d; k, v (B, H, M, d); all contiguous, in one dtype.
+    The probabilities are computed in that dtype (bf16 under autocast), as an explicit softmax
+    would. One (batch element, head) at a time: each (N, M) block stays cache-sized; the backward
+    recomputes it rather than keeping (B, H, N, M) probabilities alive between the passes.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, v):
+        B, H, N, d = q.shape
+        M = k.shape[2]
+        y = torch.empty(B, H, N, d, dtype=q.dtype, device=q.device)
+        w = torch.empty(B, N, M, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
+        for b in range(B):
+            for h in range(H):
+                p = torch.softmax(torch.mm(q[b, h], k[b, h].t()), dim=-1)  # (N, M)
+                torch.mm(p, v[b, h], out=y[b, h])
+                if h == 0:  # the head sum, accumulated in fp32
+                    w[b].copy_(p)
+                else:
+                    w[b].add_(p)
+        w.mul_(1.0 / H)
+        ctx.save_for_backward(q, k, v)
+        ctx.set_materialize_grads(False)  # an unused output gets None, not a zero tensor
+        return y, w
+
+    @staticmethod
+    def backward(ctx, dy, dw):
+        q, k, v = ctx.saved_tensors
+        B, H, N, d = q.shape
+        dq, dk, dv = (torch.empty(t.shape, dtype=t.dtype, device=t.device) for t in (q, k, v))
+        dy = dy.to(q.dtype).contiguous() if dy is not None else q.new_zeros(q.shape)
+        for b in range(B):
+            dwb = None if dw is None else dw[b].to(q.dtype)  # ∂/∂(head sum); each head gets dw / H
+            for h in range(H):
+                p = torch.softmax(torch.mm(q[b, h], k[b, h].t()), dim=-1)  # recomputed (N, M)
+                torch.mm(p.t(), dy[b, h], out=dv[b, h])
+                if dwb is None:
+                    dp = torch.mm(dy[b, h], v[b, h].t())
+                else:  # dp = dy vᵀ + dw / H
+                    dp = torch.addmm(dwb, dy[b, h], v[b, h].t(), beta=1.0 / H)
+                ds = torch._softmax_backward_data(dp, p, -1, q.dtype)
+                torch.mm(ds, k[b, h], out=dq[b, h])
+                torch.mm(ds.t(), q[b, h], out=dk[b, h])
+        return dq, dk, dv
+
+
+def attention_with_weights(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor):
+    """(y (B, H, N, d), head-averaged weights (B, N, M) fp32) for pre-scaled q (B, H, N, d)."""
+    dt = torch.promote_types(torch.promote_types(q.dtype, k.dtype), v.dtype)
+    q, k, v = (t.to(dt).contiguous() for t in (q, k, v))  # (B, H, ·, d) blocks for the batched matmuls
+    return _AttentionWithWeights.apply(q, k, v)
+
+
 class MultiHeadAttention(nn.Module):
     def __init__(self, dims: int, heads: int):
         super().__init__()
@@ -27,27 +92,48 @@ class MultiHeadAttention(nn.Module):
         self.heads, self.d_k = heads, dims // heads
         self.q, self.k, self.v, self.out = (nn.Linear(dims, dims) for _ in range(4))
 
-    def _split(self, x: torch.Tensor) -> torch.Tensor:
-        B, N, _ = x.shape
-        return x.reshape(B, N, self.heads, self.d_k).transpose(1, 2)  # (B, H, N, d_k)
+    def _proj(self, mods: tuple[nn.Linear, ...], x: torch.Tensor, scale: float = 1.0):
+        """x (B, N, C) through the Linears ``mods`` as one matmul -> (len(mods), B, H, N, d_k) views.
+
+        ``scale`` multiplies the first Linear's output (folded into its weight and bias)."""
+        ws, bs = [m.weight for m in mods], [m.bias for m in mods]
+        if scale != 1.0:
+            ws[0], bs[0] = ws[0] * scale, bs[0] * scale
+        if len(mods) > 1:
+            ws, bs = [torch.cat(ws)], [torch.cat(bs)]
+        y = F.linear(x, ws[0], bs[0])  # (B, N, len·C)
+        B, N, _ = y.shape
+        return y.view(B, N, len(mods), self.heads, self.d_k).permute(2, 0, 3, 1, 4)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, need_weights: bool = False):
         """x (B, N, C) attends to memory (B, M, C) -> (B, N, C) [, weights (B, N, M) head-averaged]."""
-        q, k, v = self._split(self.q(x)), self._split(self.k(memory)), self._split(self.v(memory))
+        weights = None
         if need_weights:
-            scores = (q * (1.0 / math.sqrt(self.d_k))) @ k.transpose(-1, -2)  # (B, H, N, M)
-            attn = torch.softmax(scores, dim=-1)  # in the compute dtype (bf16 under autocast)
-            y = attn @ v
-            weights = attn.mean(dim=1, dtype=torch.float32)  # (B, N, M) head average (Eq. 11)
+            (q,) = self._proj((self.q,), x, scale=1.0 / math.sqrt(self.d_k))
+            k, v = self._proj((self.k, self.v), memory)
+            y, weights = attention_with_weights(q, k, v)  # (B, H, N, d), (B, N, M) fp32 (Eq. 11)
         else:
-            y, weights = F.scaled_dot_product_attention(q, k, v), None
+            if memory is x:
+                q, k, v = self._proj((self.q, self.k, self.v), x)
+            else:
+                (q,) = self._proj((self.q,), x)
+                k, v = self._proj((self.k, self.v), memory)
+            y = F.scaled_dot_product_attention(q, k, v)
         B, H, N, d = y.shape
         return self.out(y.transpose(1, 2).reshape(B, N, H * d)), weights
+
+
+def _residual(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """x + y, written into y (a fresh Linear output that nothing saved) when the dtypes allow."""
+    return y.add_(x) if y.dtype == torch.promote_types(x.dtype, y.dtype) else x + y
 
 
 class FeedForward(nn.Sequential):
     def __init__(self, dims: int, ff_dims: int):
         super().__init__(nn.Linear(dims, ff_dims), nn.ReLU(), nn.Linear(ff_dims, dims))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](F.relu_(self[0](x)))
 
 
 class EncoderBlock(nn.Module):
@@ -58,8 +144,8 @@ class EncoderBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.norm1(x)
-        x = x + self.attn(h, h)[0]
-        return x + self.ff(self.norm2(x))
+        x = _residual(x, self.attn(h, h)[0])
+        return _residual(x, self.ff(self.norm2(x)))
 
 
 class DecoderBlock(nn.Module):
@@ -72,10 +158,10 @@ class DecoderBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor):
         h = self.norm1(x)
-        x = x + self.self_attn(h, h)[0]
+        x = _residual(x, self.self_attn(h, h)[0])
         y, weights = self.cross_attn(self.norm2(x), memory, need_weights=True)
-        x = x + y
-        return x + self.ff(self.norm3(x)), weights
+        x = _residual(x, y)
+        return _residual(x, self.ff(self.norm3(x))), weights
 
 
 class CrossObjectTransformer(nn.Module):
