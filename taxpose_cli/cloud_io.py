@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from taxpose_cli.errors import TaxposeError, atomic_path, atomic_write
+from taxpose_cli.quiet import silenced
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".ply", ".pcd", ".xyz", ".npy", ".npz")
 _OPEN3D_FORMATS = (".ply", ".pcd", ".xyz")
@@ -31,25 +30,6 @@ def _suffix(path: Path) -> str:
             path, f"unsupported format ({shown}); supported: {', '.join(SUPPORTED_FORMATS)}"
         )
     return ext
-
-
-@contextlib.contextmanager
-def _quiet_stderr() -> Iterator[None]:
-    """Silence C-level stderr (open3d's RPly prints parse errors there directly)."""
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError, AttributeError):
-        yield  # no real fd 2 (e.g. embedded): nothing to silence
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
 
 
 def _open3d():
@@ -108,7 +88,7 @@ def _read_open3d(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
     """open3d returns an empty cloud (no exception) for garbage: treat that as an error."""
     o3d = _open3d()
     try:
-        with _quiet_stderr():
+        with silenced(2):  # open3d's RPly prints parse errors on fd 2
             cloud = o3d.io.read_point_cloud(str(path), format=ext[1:])
     except Exception as err:  # open3d raises RuntimeError on some inputs
         raise TaxposeError(path, f"cannot parse as {ext}: {err}") from None
@@ -183,7 +163,7 @@ def _write_open3d(tmp: Path, ext: str, pts: np.ndarray, colors: np.ndarray | Non
         cloud.colors = o3d.utility.Vector3dVector(colors)
     inner = tmp.with_name(tmp.name + ext)
     try:
-        with _quiet_stderr():
+        with silenced(2):  # open3d's RPly prints parse errors on fd 2
             ok = o3d.io.write_point_cloud(str(inner), cloud, write_ascii=(ext == ".xyz"))
         if ok:
             os.replace(inner, tmp)

@@ -118,9 +118,15 @@ def render_cross_pose(
     for i, (elev, azim, label) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), i + 1, projection="3d")
         _draw_view(ax, layers, centre, half, elev, azim, label)
+    finish_figure(fig, path, title)
+
+
+def finish_figure(fig, path, title: str | None = None) -> None:
+    """Legend (from the first axes' labelled artists), title, and an atomic PNG write of ``fig``."""
     handles, labels = fig.axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
-               markerscale=3, frameon=False)
+    keep = [(h, lab) for h, lab in zip(handles, labels) if lab and not lab.startswith("_")]
+    fig.legend([h for h, _ in keep], [lab for _, lab in keep], loc="lower center", ncol=max(len(keep), 1),
+               fontsize=8, markerscale=3, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     try:

@@ -9,7 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 from taxpose_cli.cli import app
-from taxpose_cli.dataset import Dataset, Demo, write_dataset
+from taxpose_cli.dataset import Dataset, write_dataset
 from conftest import TINY, make_demo
 
 runner = CliRunner()
@@ -257,3 +257,22 @@ def test_outputs_into_special_files_do_not_replace_them(tmp_path, trained, pair_
     result = invoke("predict", a, b, "-m", out / "model.pt", "-o", device)
     assert result.exit_code == 0, result.output
     assert stat.S_ISCHR(os.stat(device).st_mode)  # still the device, not a regular file
+
+
+def test_goal_flow_method_trains_and_predicts(tmp_path, tiny_dataset):
+    small = ["goal_flow.sa1_npoint=32", "goal_flow.sa1_nsample=8", "goal_flow.sa1_width=16", "goal_flow.sa2_npoint=8",
+             "goal_flow.sa2_nsample=8", "goal_flow.sa2_width=16", "goal_flow.global_width=32", "goal_flow.fp_width=16",
+             "goal_flow.head_width=16", "sample.num_points=64", "train.batch_size=2", "train.val_samples=2",
+             "train.steps=2"]
+    result = invoke("train", tiny_dataset, "-o", tmp_path / "gf", "--method", "goal-flow", *sets(*small))
+    assert result.exit_code == 0, result.output
+    ckpt = torch.load(tmp_path / "gf" / "model.pt", weights_only=True)
+    assert ckpt["config"]["model"]["method"] == "goal_flow" and ckpt["config"]["goal_flow"]["sa1_width"] == 16
+    demo = Dataset(tiny_dataset)[0]
+    np.save(tmp_path / "a.npy", demo.action_points)
+    np.save(tmp_path / "b.npy", demo.anchor_points)
+    pose = invoke("predict", tmp_path / "a.npy", tmp_path / "b.npy", "-m", tmp_path / "gf" / "model.pt")
+    assert pose.exit_code == 0, pose.output
+    assert np.array(json.loads(pose.stdout)["transform"]).shape == (4, 4)
+    bad = invoke("train", tiny_dataset, "-o", tmp_path / "x", "--method", "dcp")
+    assert bad.exit_code == 2 and "--method" in bad.output

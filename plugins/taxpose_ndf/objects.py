@@ -222,19 +222,8 @@ def _decompose(visual: Path) -> Path:
     return visual
 
 
-class _quiet:
+def _quiet():
     """Silence the C-level stdout (V-HACD prints its progress there)."""
+    from taxpose_cli.quiet import silenced
 
-    def __enter__(self):
-        import sys
-
-        sys.stdout.flush()
-        self.fd = os.dup(1)
-        self.null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(self.null, 1)
-
-    def __exit__(self, *exc):
-        os.dup2(self.fd, 1)
-        os.close(self.fd)
-        os.close(self.null)
-        return False
+    return silenced(1)

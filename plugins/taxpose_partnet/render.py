@@ -8,10 +8,7 @@ each pixel with a body in it becomes a world point labelled with the body's id.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,23 +33,11 @@ class Camera:
     height: int
 
 
-@contextlib.contextmanager
 def quiet():
     """Silence what PyBullet's C++ side prints on stdout (URDF importer warnings) while loading."""
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError):  # no real stdout (e.g. captured by a test runner)
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
+    from taxpose_cli.quiet import silenced
+
+    return silenced(1)
 
 
 def yaw_matrix(theta: float) -> np.ndarray:

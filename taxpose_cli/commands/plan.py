@@ -205,8 +205,7 @@ def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str |
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from taxpose_cli.errors import TaxposeError, atomic_write
-    from taxpose_cli.render import COLORS, VIEWS, _cube_limits, _draw_view, _subsample
+    from taxpose_cli.render import COLORS, VIEWS, _cube_limits, _draw_view, _subsample, finish_figure
 
     act = _subsample(np.asarray(action, dtype=np.float64), 1024)  # (<=1024, 3)
     move = lambda T: act @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]  # noqa: E731
@@ -227,14 +226,4 @@ def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str |
         _draw_view(ax, layers, centre, half, elev, azim, label)
         if track is not None:
             ax.plot(track[:, 0], track[:, 1], track[:, 2], color=COLORS["gt"], linewidth=1.0, label="centroid path")
-    handles, labels = fig.axes[0].get_legend_handles_labels()
-    keep = [(h, l) for h, l in zip(handles, labels) if l and not l.startswith("_")]
-    fig.legend([h for h, _ in keep], [l for _, l in keep], loc="lower center", ncol=len(keep), fontsize=8,
-               markerscale=3, frameon=False)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    try:
-        with atomic_write(path) as tmp:
-            fig.savefig(tmp, format="png")
-    except OSError as err:
-        raise TaxposeError(path, f"cannot write image: {err.strerror or err}") from None
+    finish_figure(fig, path, title)

@@ -51,8 +51,13 @@ def train(
         warnings.warn(f"no installed plugin provides task {task_name!r}: using the core defaults", stacklevel=1)
     defaults = dict(found[1].train_defaults) if found else {}
     goal_names = list(ds.info.goal_names)
+    if method not in ("taxpose", "goal-flow", "goal_flow"):
+        raise TaxposeError("--method", f"{method!r}; expected taxpose or goal-flow")
+    method = method.replace("-", "_")
+    goal_key = "goal_flow.num_goals" if method == "goal_flow" else "model.num_goals"
+    defaults["model.method"] = method
     if goal_names:
-        defaults.setdefault("model.num_goals", len(goal_names))
+        defaults.setdefault(goal_key, len(goal_names))
     if freeze_embedding:
         set_ = [*set_, "train.freeze_embedding=true"]
     cfg = resolve(defaults, config, set_)
