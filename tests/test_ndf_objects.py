@@ -148,3 +148,26 @@ def test_an_empty_objects_folder_is_refused(tmp_path):
         ObjectLibrary("mug", tmp_path / "missing")
     with pytest.raises(TaxposeError, match="unknown object"):
         ObjectLibrary("teapot")
+
+
+def test_ndf_categories_pretrain_through_the_cli(tmp_path):
+    """`taxpose pretrain --category mug` samples the procedural mugs and writes an embedding checkpoint."""
+    import torch
+    from typer.testing import CliRunner
+
+    from taxpose_cli.cli import app
+    from taxpose_cli.plugins import all_categories
+
+    cats = all_categories()
+    assert {"mug", "bowl", "bottle"} <= set(cats)
+    mug = cats["mug"][1]
+    assert len(mug.instances("train")) == 102 and not set(mug.instances("train")) & set(mug.instances("test"))
+    cloud = mug.sample_cloud("mug_0003", np.random.default_rng(0))
+    extent = cloud.max(0) - cloud.min(0)
+    assert cloud.shape[1] == 3 and 0.08 < np.linalg.norm(extent) < 0.4  # unit diagonal × scale 0.175–0.35
+    settings = ["train.emb_dims=16", "train.k=8", "train.num_points=64", "train.batch_size=2", "train.steps=2",
+                "train.max_instances=2", "train.clouds_per_instance=1"]
+    args = ["pretrain", "--category", "mug", "-o", str(tmp_path / "mug.pt")]
+    result = CliRunner().invoke(app, args + [a for s in settings for a in ("--set", s)])
+    assert result.exit_code == 0, result.output
+    assert torch.load(tmp_path / "mug.pt", weights_only=True)["category"] == "mug"

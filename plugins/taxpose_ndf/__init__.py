@@ -13,6 +13,7 @@ Importing this package is cheap: PyBullet, trimesh and torch load only when a ho
 from __future__ import annotations
 
 from taxpose_cli.plugins import Task, TaskPlugin
+from taxpose_ndf.categories import categories
 from taxpose_ndf.commands import evaluate, generate
 
 __version__ = "0.1.0"
@@ -50,5 +51,6 @@ plugin = TaskPlugin(
     version=__version__,
     description="NDF benchmark (PyBullet): mug hanging, bowl and bottle placing, with grasps; procedural objects",
     tasks=_tasks(),
+    categories=categories(),
     hooks={"generate": generate, "eval": evaluate},
 )
