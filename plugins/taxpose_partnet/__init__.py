@@ -22,10 +22,11 @@ GOALS = ("in", "on", "left", "right")  # one-hot order of partnet.gc (the refere
 # The reference's recipe (App. F.2 / its configs): batch 16, Adam lr 1e-4 with weight decay 1e-4. Demos store
 # the action at a random start and the anchor already yawed within ±22.5° (the generator's --anchor-yaw), so
 # the sampler adds no rotation: the action keeps its identity orientation, as in the reference, and no
-# translation is needed (the pair is re-centred on the action anyway). The reference samples 200 action and
-# 1800 anchor points; the core has one N for both: 1024 (the 200 action points are padded by repetition).
+# translation is needed (the pair is re-centred on the action anyway). 200 action and 1800 anchor points, as the
+# reference samples them.
 TRAIN_DEFAULTS = {
-    "sample.num_points": 1024,
+    "sample.action_points": 200,
+    "sample.anchor_points": 1800,
     "sample.action_rotation": "none",
     "sample.action_max_translation": 0.0,
     "sample.anchor_rotation": "none",
