@@ -312,3 +312,29 @@ def test_writer_resume_damaged_partial(tmp_path: Path):
     partial_path(path).write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 40)  # truncated by a kill
     with pytest.raises(TaxposeError, match="cannot resume: the partial file is damaged"):
         DatasetWriter(path, **SETTINGS, resume=True)
+
+
+def test_data_merge_joins_shards_and_refuses_mismatches(tmp_path):
+    from taxpose_cli.cli import app as taxpose_app
+
+    rng = np.random.default_rng(3)
+
+    def shard(name, i, seed=7, task="ndf.mug_place"):
+        demos = [Demo(rng.normal(size=(30, 3)).astype(np.float32), rng.normal(size=(40, 3)).astype(np.float32),
+                      seed=i * 10 + j) for j in range(2)]
+        write_dataset(tmp_path / name, demos, task=task, phase="train", seed=seed,
+                      generator={"n": 4, "shard": f"{i}/2", "workers": i + 1})
+        return demos
+
+    a, b = shard("s0.h5", 0), shard("s1.h5", 1)
+    result = CliRunner().invoke(taxpose_app, ["data", "merge", str(tmp_path / "s0.h5"), str(tmp_path / "s1.h5"),
+                                              "-o", str(tmp_path / "all.h5")])
+    assert result.exit_code == 0, result.output
+    merged = Dataset(tmp_path / "all.h5")
+    assert [d.seed for d in merged] == [d.seed for d in a + b]
+    assert np.array_equal(merged[3].anchor_points, b[1].anchor_points)
+    assert merged.info.generator["n"] == 4 and "shard" not in merged.info.generator
+    shard("other.h5", 2, seed=8)
+    bad = CliRunner().invoke(taxpose_app, ["data", "merge", str(tmp_path / "s0.h5"), str(tmp_path / "other.h5"),
+                                           "-o", str(tmp_path / "bad.h5")])
+    assert bad.exit_code == 2 and "other.h5" in bad.output and not (tmp_path / "bad.h5").exists()

@@ -75,3 +75,36 @@ def info(
     for key, value in _rows(summary):
         table.add_row(key, Text(value))
     Console().print(table)
+
+
+SHARD_KEYS = ("shard", "workers")  # generator settings that may differ between the shards of one dataset
+
+
+@app.command("merge")
+def merge(
+    files: list[Path] = typer.Argument(..., help="HDF5 datasets to join, e.g. the shards of one `generate` job."),
+    out: Path = typer.Option(..., "--out", "-o", help="The merged HDF5 dataset."),
+):
+    """Join datasets of the same task into one file (e.g. `--shard I/N` outputs), demos in argument order.
+
+    Task, phase, seed, goal names and the generator settings (apart from shard and workers) must agree.
+
+    Example: taxpose data merge mug_0.h5 mug_1.h5 -o data/ndf/mug_place.h5
+    """
+    from taxpose_cli.dataset import Dataset, write_dataset
+    from taxpose_cli.errors import TaxposeError
+
+    datasets = [Dataset(f) for f in files]
+    first = datasets[0].info
+
+    def key(info):
+        generator = {k: v for k, v in info.generator.items() if k not in SHARD_KEYS}
+        return info.task, info.phase, info.seed, list(info.goal_names), generator
+
+    for f, ds in zip(files[1:], datasets[1:]):
+        if key(ds.info) != key(first):
+            raise TaxposeError(f, f"does not match {files[0]} (task, phase, seed, goal_names or generator settings)")
+    generator = {**key(first)[4], "merged_from": [str(f) for f in files]}
+    write_dataset(out, [demo for ds in datasets for demo in ds], task=first.task, phase=first.phase,
+                  generator=generator, seed=first.seed, goal_names=first.goal_names)
+    typer.echo(f"wrote {out}: {sum(len(ds) for ds in datasets)} demos from {len(files)} files")
