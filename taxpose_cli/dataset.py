@@ -53,10 +53,21 @@ from taxpose_cli.dataset_schema import (DEMO_ATTRS, PER_POINT, SCHEMA_VERSION, D
 from taxpose_cli.errors import TaxposeError, atomic_write
 
 __all__ = ["SCHEMA_VERSION", "Demo", "DatasetInfo", "Dataset", "DatasetWriter", "write_dataset", "summarize",
-           "partial_path", "check_demo"]
+           "partial_path", "parse_shard", "check_demo"]
 
 _COMPRESS = dict(compression="gzip", compression_opts=4, shuffle=True, chunks=True)
 _INCOMPLETE = ".incomplete"  # a demo being written; dropped when a partial file is resumed
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` (a generator's ``--shard``: make only demos i with i % N == I) -> (I, N)."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise TaxposeError("--shard", f"{text!r} is not I/N (e.g. 0/4)") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise TaxposeError("--shard", f"{text!r}: need 0 <= I < N")
+    return i, n
 
 
 def partial_path(path: str | os.PathLike) -> Path:

@@ -107,10 +107,15 @@ def render_cross_pose(
     pred = _subsample(_as_cloud(path, "predicted action", action_pred))
     gt = None if action_gt is None else _subsample(_as_cloud(path, "ground-truth action", action_gt))
 
+    finish_figure(views_figure(_layers(anchor, start, pred, gt)), path, title)
+
+
+def views_figure(layers, track: np.ndarray | None = None):
+    """A Figure with one 3D axes per entry of VIEWS, each drawing ``layers`` ((points, label, style) triples)
+    at a common equal-aspect scale, and optionally a polyline ``track`` (T, 3)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    layers = _layers(anchor, start, pred, gt)
     centre, half = _cube_limits([pts for pts, _, _ in layers])
     fig = Figure(figsize=(10.0, 5.2), dpi=100)
     FigureCanvasAgg(fig)
@@ -118,7 +123,9 @@ def render_cross_pose(
     for i, (elev, azim, label) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), i + 1, projection="3d")
         _draw_view(ax, layers, centre, half, elev, azim, label)
-    finish_figure(fig, path, title)
+        if track is not None:
+            ax.plot(track[:, 0], track[:, 1], track[:, 2], color=COLORS["gt"], linewidth=1.0, label="centroid path")
+    return fig
 
 
 def finish_figure(fig, path, title: str | None = None) -> None:

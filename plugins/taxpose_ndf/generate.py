@@ -16,15 +16,9 @@ _state: dict = {}  # per process: scene and library
 
 
 def parse_shard(text: str) -> tuple[int, int]:
-    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.dataset import parse_shard as core_parse_shard
 
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise TaxposeError("--shard", f"{text!r} is not I/N (e.g. 0/4)") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise TaxposeError("--shard", f"{text!r}: need 0 <= I < N")
-    return i, n
+    return core_parse_shard(text)
 
 
 def _init(category: str, objects: str | None, width: int, height: int) -> None:

@@ -80,15 +80,9 @@ def _names(text: str, default):
 
 
 def _parse_shard(text: str) -> tuple[int, int]:
-    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.dataset import parse_shard as core_parse_shard
 
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise TaxposeError("--shard", f"{text!r} is not I/N, e.g. 0/4") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise TaxposeError("--shard", f"{text!r}: need 0 ≤ I < N")
-    return i, n
+    return core_parse_shard(text)
 
 
 def _init_worker(settings_dict: dict) -> None:

@@ -202,10 +202,7 @@ def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str |
     """Two-view PNG: anchor red, action at start blue, at goal green, ``between`` poses grey, and
     the centroid's track; with no path (a failed plan), start and goal only."""
     import numpy as np
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from taxpose_cli.render import COLORS, VIEWS, _cube_limits, _draw_view, _subsample, finish_figure
+    from taxpose_cli.render import COLORS, _subsample, finish_figure, views_figure
 
     act = _subsample(np.asarray(action, dtype=np.float64), 1024)  # (<=1024, 3)
     move = lambda T: act @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]  # noqa: E731
@@ -217,13 +214,5 @@ def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str |
     layers += [(act, "action (start)", dict(s=4, color=COLORS["start"])),
                (move(T_goal), "action (goal)", dict(s=4, color=COLORS["pred"]))]
     track = np.array([move(T).mean(axis=0) for T in poses]) if poses else None  # (P, 3)
-    centre, half = _cube_limits([pts for pts, _, _ in layers])
-    fig = Figure(figsize=(10.0, 5.2), dpi=100)
-    FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.08, top=0.9, wspace=0.05)
-    for i, (elev, azim, label) in enumerate(VIEWS):
-        ax = fig.add_subplot(1, len(VIEWS), i + 1, projection="3d")
-        _draw_view(ax, layers, centre, half, elev, azim, label)
-        if track is not None:
-            ax.plot(track[:, 0], track[:, 1], track[:, 2], color=COLORS["gt"], linewidth=1.0, label="centroid path")
+    fig = views_figure(layers, track)
     finish_figure(fig, path, title)
