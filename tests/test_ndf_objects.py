@@ -159,7 +159,9 @@ def test_ndf_categories_pretrain_through_the_cli(tmp_path):
     from taxpose_cli.plugins import all_categories
 
     cats = all_categories()
-    assert {"mug", "bowl", "bottle"} <= set(cats)
+    assert {"mug", "bowl", "bottle", "rack", "slab", "gripper"} <= set(cats)
+    rack = cats["rack"][1].sample_cloud("rack", np.random.default_rng(0))
+    assert rack.shape[1] == 3 and len(rack) > 1000 and abs(rack[:, 0].mean() - 0.59) < 0.05  # the post at x 0.59
     mug = cats["mug"][1]
     assert len(mug.instances("train")) == 102 and not set(mug.instances("train")) & set(mug.instances("test"))
     cloud = mug.sample_cloud("mug_0003", np.random.default_rng(0))

@@ -1,8 +1,10 @@
 """Object categories of the NDF plugin for embedding pretraining (``taxpose pretrain --category mug``).
 
-A category's cloud is sampled from an instance's procedural mesh surface at a random trial scale (the
-benchmark's scale range), in the upright frame: the 4 cameras of the benchmark see most of an object, so
-the full surface stands in for a rendering. Instances are the procedural train/test splits.
+Mugs, bowls, bottles: a cloud is sampled from an instance's procedural mesh surface at a random trial scale
+(the benchmark's scale range), in the upright frame (the 4 cameras see most of an object, so the full
+surface stands in for a rendering); instances are the procedural train/test splits. Rack, slab, gripper:
+the single instance used at test time (as App. E.2 pretrains them), rendered by the benchmark's 4 cameras
+in its scene (320×240), the gripper parked as the grasp task observes it.
 """
 
 from __future__ import annotations
@@ -39,6 +41,24 @@ def _sampler(category: str):
     return sample_cloud
 
 
+_SCENES: dict = {}  # one rendering scene per anchor kind, per process
+
+
+def _rendered(kind: str):
+    def sample_cloud(instance: str, rng: np.random.Generator) -> np.ndarray:
+        from taxpose_ndf.scene import Scene
+
+        anchor = "slab" if kind == "slab" else "rack"
+        if anchor not in _SCENES:
+            _SCENES[anchor] = Scene(anchor, 320, 240)
+        return _SCENES[anchor].capture()["gripper" if kind == "gripper" else "anchor"]  # (K, 3) world frame
+
+    return sample_cloud
+
+
 def categories() -> list[Category]:
-    return [Category(c, f"procedural {c}s (mesh surface at the benchmark's scales)", _instances(c), _sampler(c))
-            for c in ("mug", "bowl", "bottle")]
+    objects = [Category(c, f"procedural {c}s (mesh surface at the benchmark's scales)", _instances(c), _sampler(c))
+               for c in ("mug", "bowl", "bottle")]
+    single = [Category(k, f"the benchmark's {k} (the test-time instance, rendered)", lambda split, k=k: [k],
+                       _rendered(k)) for k in ("rack", "slab", "gripper")]
+    return objects + single
