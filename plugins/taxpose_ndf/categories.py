@@ -41,17 +41,20 @@ def _sampler(category: str):
     return sample_cloud
 
 
-_SCENES: dict = {}  # one rendering scene per anchor kind, per process
+_CLOUDS: dict = {}  # the rendered cloud of each single-instance category (the scene is static), per process
 
 
 def _rendered(kind: str):
     def sample_cloud(instance: str, rng: np.random.Generator) -> np.ndarray:
         from taxpose_ndf.scene import Scene
 
-        anchor = "slab" if kind == "slab" else "rack"
-        if anchor not in _SCENES:
-            _SCENES[anchor] = Scene(anchor, 320, 240)
-        return _SCENES[anchor].capture()["gripper" if kind == "gripper" else "anchor"]  # (K, 3) world frame
+        if kind not in _CLOUDS:
+            scene = Scene("slab" if kind == "slab" else "rack", 320, 240)
+            try:  # closed at once: an open PyBullet client would become other code's default client
+                _CLOUDS[kind] = scene.capture()["gripper" if kind == "gripper" else "anchor"]  # (K, 3) world
+            finally:
+                scene.close()
+        return _CLOUDS[kind]
 
     return sample_cloud
 
