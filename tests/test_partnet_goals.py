@@ -105,3 +105,22 @@ def test_action_urdfs_load_at_scale(tmp_path):
             assert np.allclose(np.subtract(hi, lo), (mhi - mlo) * 3.0, atol=0.01), name
     finally:
         scene.close()
+
+
+def test_goal_sites_do_not_depend_on_other_pybullet_clients(scene_lib):
+    """Every PyBullet call goes to the scene's own client: another client opened first (PyBullet's default
+    client then) changes nothing."""
+    import pybullet as p
+
+    scene, lib = scene_lib
+    inst = lib.get(furniture.instance_ids("drawer", "train")[0])
+    scene.load_anchor(inst)
+    alone = find_sites(scene)
+    other = p.connect(p.DIRECT)
+    try:
+        scene.load_anchor(inst)
+        with_other = find_sites(scene)
+    finally:
+        p.disconnect(other)
+    assert {g for g, s in alone.items() if s is not None} == {g for g, s in with_other.items() if s is not None}
+    assert {g for g, s in alone.items() if s is not None} == set(DEFINED["drawer"])

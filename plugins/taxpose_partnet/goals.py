@@ -69,7 +69,8 @@ def _inside(scene, goal, grid):
     axes = [np.linspace(lo[k], hi[k], grid) for k in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     L = float(np.linalg.norm(hi - lo)) + 0.1
-    part = [j for j in range(scene.p.getNumJoints(scene.anchor.body)) if j not in scene.anchor.static_links]
+    joints = scene.p.getNumJoints(scene.anchor.body, physicsClientId=scene.client)
+    part = [j for j in range(joints) if j not in scene.anchor.static_links]
     if drawer:
         need = [(-1, 0, 0), (1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, -1)]
         ok = np.ones(len(pts), bool)
