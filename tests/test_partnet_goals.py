@@ -108,19 +108,21 @@ def test_action_urdfs_load_at_scale(tmp_path):
 
 
 def test_goal_sites_do_not_depend_on_other_pybullet_clients(scene_lib):
-    """Every PyBullet call goes to the scene's own client: another client opened first (PyBullet's default
-    client then) changes nothing."""
+    """Every PyBullet call goes to the scene's own client: a scene created while other clients are open (PyBullet's
+    default client 0 holding another world) finds the same goal sites."""
     import pybullet as p
 
     scene, lib = scene_lib
     inst = lib.get(furniture.instance_ids("drawer", "train")[0])
     scene.load_anchor(inst)
-    alone = find_sites(scene)
+    alone = {g for g, s in find_sites(scene).items() if s is not None}
+    scene.load_anchor(lib.get(furniture.instance_ids("table", "train")[0]))  # another world in this client
     other = p.connect(p.DIRECT)
+    second = Scene()
     try:
-        scene.load_anchor(inst)
-        with_other = find_sites(scene)
+        second.load_anchor(inst)
+        beside = {g for g, s in find_sites(second).items() if s is not None}
     finally:
+        second.close()
         p.disconnect(other)
-    assert {g for g, s in alone.items() if s is not None} == {g for g, s in with_other.items() if s is not None}
-    assert {g for g, s in alone.items() if s is not None} == set(DEFINED["drawer"])
+    assert alone == beside == set(DEFINED["drawer"])
