@@ -34,3 +34,22 @@ def tiny_dataset(tmp_path):
     path = tmp_path / "tiny.h5"
     write_dataset(path, [make_demo(rng, i) for i in range(3)], task="test.place", phase="train", seed=0)
     return path
+
+
+# Settings of an untrained tiny TAX-Pose checkpoint for plugin tests (dotted, as `--set` takes them).
+TINY_MODEL = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
+
+
+def untrained_checkpoint(path, task: str, goal_names=(), overrides=None):
+    """Save an untrained tiny TAX-Pose model (seed 0) as a checkpoint of ``task`` at ``path``; returns the path."""
+    import torch
+
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.model.taxpose import TAXPose
+
+    settings = dict(overrides or TINY_MODEL, **({"model.num_goals": len(goal_names)} if goal_names else {}))
+    cfg = apply_overrides(Config(), settings)
+    torch.manual_seed(0)
+    return save_checkpoint(path, {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
+                                  "model": TAXPose(cfg.model).state_dict(), "step": 0})

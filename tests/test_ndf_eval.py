@@ -12,9 +12,7 @@ from typer.testing import CliRunner
 
 import taxpose_ndf
 import taxpose_ndf.evaluate as E
-from taxpose_cli.checkpoint import save_checkpoint
-from taxpose_cli.config import Config, apply_overrides
-from taxpose_cli.model.taxpose import TAXPose
+from conftest import untrained_checkpoint
 
 TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 SMALL = ["--width", "320", "--height", "240"]
@@ -29,14 +27,8 @@ def _objects_cache(tmp_path_factory, monkeypatch):
 def models(tmp_path_factory):
     """Untrained tiny checkpoints for the mug tasks (and one of another task)."""
     folder = tmp_path_factory.mktemp("models")
-    cfg = apply_overrides(Config(), TINY)
-    torch.manual_seed(0)
-    state = TAXPose(cfg.model).state_dict()
-    paths = {}
-    for task in ("ndf.mug_grasp", "ndf.mug_place", "ndf.bowl_place"):
-        paths[task] = save_checkpoint(folder / f"{task}.pt", {"task": task, "goal_names": [],
-                                                              "config": cfg.to_dict(), "model": state, "step": 0})
-    return paths
+    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
+            for task in ("ndf.mug_grasp", "ndf.mug_place", "ndf.bowl_place")}
 
 
 def _app() -> typer.Typer:

@@ -11,7 +11,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from typer.testing import CliRunner
 
 import taxpose_ndf
@@ -113,16 +112,10 @@ def test_a_goal_inside_the_table_is_refused_and_the_teleport_is_unchanged(monkey
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    from taxpose_cli.checkpoint import save_checkpoint
-    from taxpose_cli.config import Config, apply_overrides
-    from taxpose_cli.model.taxpose import TAXPose
+    from conftest import untrained_checkpoint
 
     folder = tmp_path_factory.mktemp("models")
-    cfg = apply_overrides(Config(), TINY)
-    torch.manual_seed(0)
-    state = TAXPose(cfg.model).state_dict()
-    return {task: save_checkpoint(folder / f"{task}.pt", {"task": task, "goal_names": [], "config": cfg.to_dict(),
-                                                          "model": state, "step": 0})
+    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
             for task in ("ndf.mug_grasp", "ndf.mug_place")}
 
 

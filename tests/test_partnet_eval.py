@@ -12,7 +12,6 @@ from typer.testing import CliRunner
 
 from taxpose_cli import se3
 from taxpose_cli.checkpoint import save_checkpoint
-from taxpose_cli.config import Config, apply_overrides
 from taxpose_cli.dataset import Demo, write_dataset
 from taxpose_cli.plugins import register, unregister
 from taxpose_partnet.evaluate import aggregate
@@ -79,14 +78,9 @@ def test_a_cell_is_the_mean_of_its_pairs():
 
 
 def _taxpose_checkpoint(path, task="partnet.in", goal_names=()):
-    from taxpose_cli.model.taxpose import TAXPose
+    from conftest import untrained_checkpoint
 
-    overrides = dict(TINY, **({"model.num_goals": len(goal_names)} if goal_names else {}))
-    cfg = apply_overrides(Config(), overrides)
-    torch.manual_seed(0)
-    save_checkpoint(path, {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
-                           "model": TAXPose(cfg.model).state_dict(), "step": 0})
-    return path
+    return untrained_checkpoint(path, task, goal_names, overrides=TINY)
 
 
 def _pairs(path, rng):
