@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taxpose_cli.errors import TaxposeError, atomic_path, atomic_write
+from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_cli.quiet import silenced
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".ply", ".pcd", ".xyz", ".npy", ".npz")
@@ -208,7 +208,5 @@ def write_cloud(
                     raise TaxposeError(path, f"open3d could not write the {ext} file")
             else:
                 _write_numpy(tmp, ext, pts, colors)
-    except OSError as err:
-        with contextlib.suppress(OSError):  # a failed final rename leaves the temp file
-            atomic_path(path).unlink()
+    except OSError as err:  # atomic_write has removed its temporary file
         raise TaxposeError(path, f"cannot write: {err.strerror or err}") from None
