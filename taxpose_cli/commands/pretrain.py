@@ -26,7 +26,7 @@ def pretrain(
     from rich.console import Console
     from rich.table import Table
 
-    from taxpose_cli.commands.train import _Progress
+    from taxpose_cli.commands.train import ProgressBar
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.plugins import all_categories
     from taxpose_cli.pretraining import CloudBank, parse_pretrain_sets
@@ -54,7 +54,7 @@ def pretrain(
         raise TaxposeError("--category", f"category {category!r} has no training instances")
     with console.status(f"sampling clouds of {min(len(instances), cfg.max_instances)} {category} instances"):
         bank = CloudBank(instances, cat.sample_cloud, cfg)
-    with _Progress(console, label="pretrain") as progress:
+    with ProgressBar(console, label="pretrain") as progress:
         metrics = run_pretraining(bank, cfg, out, category=category, resume=resume, device=device,
                                   precision=precision, progress=progress)
     console.print(f"[green]done[/green]: {out}  (invariance {metrics.get('invariance_before', float('nan')):.3f} "

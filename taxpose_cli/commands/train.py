@@ -77,7 +77,7 @@ def train(
     import os
 
     main_process = os.environ.get("RANK", "0") == "0"
-    with _Progress(console, enabled=main_process) as progress:
+    with ProgressBar(console, enabled=main_process) as progress:
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
                                resume=resume, device=device, precision=precision, progress=progress,
                                pretrained=pretrained)
@@ -87,7 +87,7 @@ def train(
     console.print(f"[green]done[/green]: {out / 'model.pt'}  ({shown})")
 
 
-class _Progress:
+class ProgressBar:
     """A Rich progress bar with the loss terms, steps/s and ETA."""
 
     def __init__(self, console, enabled: bool = True, label: str = "train"):
