@@ -30,6 +30,19 @@ from taxpose_cli import CHECKPOINT_FORMAT, __version__
 from taxpose_cli.errors import TaxposeError, atomic_write
 
 KIND = "taxpose-model"
+# what a training checkpoint holds beyond the model itself; a shipped file drops it
+TRAINING_STATE = ("optimizer", "sampler_states")
+
+
+def models_dir() -> Path:
+    """Where shipped models live: ``$TAXPOSE_MODELS``, else ``data/models/`` of this checkout."""
+    env = os.environ.get("TAXPOSE_MODELS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "data" / "models"
+
+
+def shipped_model(task: str) -> Path:
+    """The shipped model of a task: ``ndf.mug_place`` → ``<models_dir>/ndf_mug_place.pt``."""
+    return models_dir() / (task.replace(".", "_") + ".pt")
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any], kind: str = KIND) -> Path:
@@ -75,6 +88,20 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None, kind: str 
     if task is not None and data.get("task") and data["task"] != task:
         raise TaxposeError(path, f"checkpoint is for task {data['task']!r}, not {task!r}")
     return data
+
+
+def export_model(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True) -> dict[str, Any]:
+    """Write a model checkpoint for shipping: no training state, float16 weights if ``half``.
+
+    Loading casts the weights back to float32 (``build_model``), so a shipped file predicts as its
+    source up to float16 rounding of the weights. Returns the written payload.
+    """
+    data = load_checkpoint(src)
+    payload = {k: v for k, v in data.items() if k not in TRAINING_STATE + ("format", "taxpose_version", "kind")}
+    if half:
+        payload["model"] = {k: v.half() if v.is_floating_point() else v for k, v in data["model"].items()}
+    save_checkpoint(dst, payload)
+    return payload
 
 
 def build_model(data: dict[str, Any], path: str | os.PathLike = "checkpoint"):

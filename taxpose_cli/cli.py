@@ -13,6 +13,7 @@ import typer
 
 from taxpose_cli import __version__
 from taxpose_cli.commands import data as data_cmd
+from taxpose_cli.commands import export as export_cmd
 from taxpose_cli.commands import plan as plan_cmd
 from taxpose_cli.commands import predict as predict_cmd
 from taxpose_cli.commands import pretrain as pretrain_cmd
@@ -70,6 +71,7 @@ app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)
 app.command("predict")(predict_cmd.predict)
 app.command("plan")(plan_cmd.plan)
+app.command("export")(export_cmd.export)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):

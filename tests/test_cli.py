@@ -40,7 +40,7 @@ def trained(tmp_path_factory):
 def test_help_lists_the_commands():
     result = invoke("--help")
     assert result.exit_code == 0
-    for command in ("pretrain", "train", "predict", "plan", "tasks", "data"):
+    for command in ("pretrain", "train", "predict", "plan", "export", "tasks", "data"):
         assert command in result.output
 
 
@@ -276,3 +276,32 @@ def test_goal_flow_method_trains_and_predicts(tmp_path, tiny_dataset):
     assert np.array(json.loads(pose.stdout)["transform"]).shape == (4, 4)
     bad = invoke("train", tiny_dataset, "-o", tmp_path / "x", "--method", "dcp")
     assert bad.exit_code == 2 and "--method" in bad.output
+
+
+def test_export_ships_a_half_precision_model_that_predict_finds_by_task(tmp_path, trained, pair_files, monkeypatch):
+    """`taxpose export` drops the training state and rounds the weights to float16; `predict --task` finds
+    the file under $TAXPOSE_MODELS; a --full export predicts exactly the source model's pose."""
+    _, out = trained
+    a, b = pair_files
+    models = tmp_path / "models"
+    monkeypatch.setenv("TAXPOSE_MODELS", str(models))
+    result = invoke("export", out / "checkpoints" / "last.pt", "-o", models / "test_place.pt")
+    assert result.exit_code == 0, result.output
+    shipped = torch.load(models / "test_place.pt", weights_only=True)
+    source = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
+    assert "optimizer" not in shipped and "sampler_states" not in shipped and shipped["step"] == source["step"]
+    for name, value in source["model"].items():
+        expected = value.half() if value.is_floating_point() else value
+        assert shipped["model"][name].dtype == expected.dtype and torch.equal(shipped["model"][name], expected)
+    assert (models / "test_place.pt").stat().st_size < 0.6 * (out / "model.pt").stat().st_size
+    by_task = invoke("predict", a, b, "--task", "test.place")
+    assert by_task.exit_code == 0, by_task.output
+    assert json.loads(by_task.stdout)["model"]["path"] == str(models / "test_place.pt")
+    assert invoke("export", out / "model.pt", "-o", models / "test_place.pt", "--full").exit_code == 0
+    poses = [json.loads(invoke("predict", a, b, *how, "--precision", "fp32").stdout)["transform"]
+             for how in (["-m", out / "model.pt"], ["--task", "test.place"])]
+    assert poses[0] == poses[1]
+    missing = invoke("predict", a, b, "--task", "test.other")
+    assert missing.exit_code == 2 and f"{models / 'test_other.pt'}: no such checkpoint" in missing.output
+    neither = invoke("predict", a, b)
+    assert neither.exit_code == 2 and "--model" in neither.output

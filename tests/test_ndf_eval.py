@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,11 +125,15 @@ def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
     assert not (tmp_path / "r.json").exists()
 
 
-def test_the_default_models_are_looked_for_in_data_models(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+def test_the_default_models_are_the_shipped_ones(tmp_path, monkeypatch):
+    import taxpose_cli
+    from taxpose_cli.checkpoint import models_dir
+
+    assert models_dir() == Path(taxpose_cli.__file__).resolve().parents[1] / "data" / "models"
+    monkeypatch.setenv("TAXPOSE_MODELS", str(tmp_path / "models"))
     result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "bottle", "--trials", "1", *SMALL])
     assert result.exit_code == 2
-    assert "data/models/ndf_bottle_grasp.pt: no such checkpoint" in result.output
+    assert f"{tmp_path / 'models' / 'ndf_bottle_grasp.pt'}: no such checkpoint" in result.output
 
 
 def test_generate_train_eval_end_to_end(models, tmp_path):

@@ -10,9 +10,6 @@ from typing import Optional
 
 import typer
 
-DEFAULT_MODELS = Path("data/models")
-
-
 def generate(
     object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
     phase: str = typer.Option(..., "--phase", help="grasp (gripper around the object) or place (on the rack/slab)."),
@@ -93,6 +90,7 @@ def evaluate(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from taxpose_cli.checkpoint import shipped_model
     from taxpose_cli.errors import TaxposeError, atomic_write
     from taxpose_ndf.evaluate import load_predictor, run_eval
     from taxpose_ndf.objects import ObjectLibrary
@@ -104,8 +102,8 @@ def evaluate(
     if hold not in ("constraint", "friction"):
         raise TaxposeError("--hold", f"{hold!r}; expected constraint or friction")
     ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
-    grasp_model = grasp_model or DEFAULT_MODELS / f"ndf_{object}_grasp.pt"
-    place_model = place_model or DEFAULT_MODELS / f"ndf_{object}_place.pt"
+    grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
+    place_model = place_model or shipped_model(f"ndf.{object}_place")
     info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed).model_info
             for k, path in (("grasp", grasp_model), ("place", place_model))}
     settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),

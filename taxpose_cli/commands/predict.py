@@ -16,7 +16,8 @@ CONVENTION = ("transform maps the action cloud's points, in the frame of the inp
 def predict(
     action: Optional[Path] = typer.Argument(None, help="Action cloud (.ply .pcd .xyz .npy .npz)."),
     anchor: Optional[Path] = typer.Argument(None, help="Anchor cloud (.ply .pcd .xyz .npy .npz)."),
-    model: Path = typer.Option(..., "--model", "-m", help="Model checkpoint (model.pt of `taxpose train`)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (model.pt of `taxpose "
+                                         "train`) [the shipped data/models/<task>.pt of --task]."),
     out: str = typer.Option("-", "--out", "-o", help="pose.json path, or - for stdout."),
     moved: Optional[Path] = typer.Option(None, "--moved", help="Write the action cloud moved by the pose."),
     render: Optional[Path] = typer.Option(None, "--render", help="PNG: anchor red, action start blue, predicted green."),
@@ -25,12 +26,14 @@ def predict(
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
     seed: int = typer.Option(0, "--seed", help="Seed of the farthest-point downsampling."),
-    task: Optional[str] = typer.Option(None, "--task", help="Refuse a model trained for another task."),
+    task: Optional[str] = typer.Option(None, "--task", help="Refuse a model trained for another task; without "
+                                       "--model, use the task's shipped model (e.g. ndf.mug_place)."),
 ):
     """Predict the cross-pose T_AB that puts ACTION where the task wants it relative to ANCHOR.
 
     Examples:
       taxpose predict mug.ply rack.ply -m runs/mug_place/model.pt -o pose.json
+      taxpose predict mug.ply rack.ply --task ndf.mug_place -o pose.json     (the shipped model)
       taxpose predict mug.ply rack.ply -m model.pt -o - | jq .transform
       taxpose predict --pairs test.h5 -m model.pt -o poses.json
     """
@@ -40,6 +43,12 @@ def predict(
         raise TaxposeError(None, "give either ACTION and ANCHOR clouds, or --pairs FILE.h5")
     if pairs is not None and (moved or render):
         raise TaxposeError("--pairs", "--moved and --render apply to a single pair only")
+    if model is None:
+        if task is None:
+            raise TaxposeError("--model", "missing: give --model FILE, or --task T for the shipped model of T")
+        from taxpose_cli.checkpoint import shipped_model
+
+        model = shipped_model(task)
     predictor = Predictor(model, device, precision, seed, task)
     if pairs is not None:
         result = predictor.batch(pairs, goal)
