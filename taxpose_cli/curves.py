@@ -1,0 +1,119 @@
+"""Validation curves of several training runs side by side (e.g. with and without pretraining, Table 7).
+
+Reads each run's ``metrics.jsonl`` (``taxpose train -o RUN``), draws its validation rotation and
+translation errors against training steps into one PNG, and prints a Markdown table of the errors at the
+validation steps the runs share (optionally written as JSON). A benchmark helper, not a subcommand::
+
+    python -m taxpose_cli.curves "no pretraining=runs/mug_place" "pretrained=runs/mug_place_pre" \\
+        -o docs/place_curves.png --json results/place_curves.json --max-step 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from taxpose_cli.errors import TaxposeError, atomic_write
+
+# (key in metrics.jsonl, axis label, scale to the plotted unit); the `fit_*` keys when a run had no --val
+METRICS = (("val_rot_err_deg", "rotation error (°)", 1.0), ("val_trans_err_m", "translation error (cm)", 100.0))
+
+
+def read_curves(run: Path, max_step: int | None = None) -> dict[str, dict[int, float]]:
+    """{metric: {step: value}} of a run's validation lines (``val_*``, else ``fit_*``)."""
+    path = run / "metrics.jsonl" if run.is_dir() else run
+    if not path.exists():
+        raise TaxposeError(path, "no such metrics file (is it a `taxpose train` run directory?)")
+    curves: dict[str, dict[int, float]] = {key: {} for key, _, _ in METRICS}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            raise TaxposeError(path, f"line {n} is not JSON") from None
+        step = int(record.get("step", -1))
+        if max_step is not None and step > max_step:
+            continue
+        for key, _, _ in METRICS:
+            value = record.get(key, record.get(key.replace("val_", "fit_")))
+            if value is not None:
+                curves[key][step] = float(value)
+    if not curves[METRICS[0][0]]:
+        raise TaxposeError(path, "no validation lines (val_rot_err_deg) in it")
+    return curves
+
+
+def shared_table(runs: dict[str, dict[str, dict[int, float]]]) -> dict:
+    """The errors of every run at the validation steps all runs have: {"steps": [...], label: {metric: [...]}}."""
+    steps = sorted(set.intersection(*(set(c[METRICS[0][0]]) for c in runs.values())))
+    return {"steps": steps, **{label: {key: [c[key][s] for s in steps] for key, _, _ in METRICS}
+                               for label, c in runs.items()}}
+
+
+def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | None = None) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10.0, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    for i, (key, label, scale) in enumerate(METRICS):
+        ax = fig.add_subplot(1, len(METRICS), i + 1)
+        for name, curves in runs.items():
+            steps = sorted(curves[key])
+            ax.plot(steps, [curves[key][s] * scale for s in steps], marker="o", markersize=3, label=name)
+        ax.set_xlabel("training step")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_write(out) as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def markdown(table: dict) -> str:
+    labels = [k for k in table if k != "steps"]
+    head = "| step | " + " | ".join(f"{lab}: rot (°) / trans (cm)" for lab in labels) + " |"
+    rows = [head, "|---" * (len(labels) + 1) + "|"]
+    for j, step in enumerate(table["steps"]):
+        cells = [f"{table[lab]['val_rot_err_deg'][j]:.1f} / {100 * table[lab]['val_trans_err_m'][j]:.1f}"
+                 for lab in labels]
+        rows.append(f"| {step} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m taxpose_cli.curves", description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", help="LABEL=RUN_DIR (a `taxpose train` run directory)")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="PNG to write")
+    parser.add_argument("--json", type=Path, help="also write the shared-step table as JSON")
+    parser.add_argument("--max-step", type=int, help="ignore validations after this step")
+    parser.add_argument("--title")
+    args = parser.parse_args(argv)
+    try:
+        runs, paths = {}, {}
+        for item in args.runs:
+            label, sep, run = item.partition("=")
+            if not sep or not label or not run:
+                raise TaxposeError(item, "expected LABEL=RUN_DIR")
+            runs[label], paths[label] = read_curves(Path(run), args.max_step), run
+        table = shared_table(runs)
+        draw(runs, args.out, args.title)
+        if args.json:
+            with atomic_write(args.json) as tmp:
+                tmp.write_text(json.dumps({"runs": paths, **table}, indent=1) + "\n")
+    except TaxposeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(markdown(table))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

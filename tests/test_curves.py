@@ -1,0 +1,40 @@
+"""The validation-curve helper behind the pretraining comparison (python -m taxpose_cli.curves)."""
+
+from __future__ import annotations
+
+import json
+
+from taxpose_cli import curves
+
+
+def _run(path, vals):
+    path.mkdir()
+    lines = [{"step": 10, "loss": 1.0}]
+    lines += [{"step": s, "val_rot_err_deg": r, "val_trans_err_m": t} for s, r, t in vals]
+    (path / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+
+
+def test_curves_table_holds_the_shared_steps_and_the_png_is_written(tmp_path, capsys):
+    _run(tmp_path / "a", [(250, 90.0, 0.3), (500, 20.0, 0.05), (750, 10.0, 0.02)])
+    _run(tmp_path / "b", [(250, 60.0, 0.2), (500, 8.0, 0.01)])
+    code = curves.main([f"no pretraining={tmp_path / 'a'}", f"pretrained={tmp_path / 'b'}",
+                        "-o", str(tmp_path / "c.png"), "--json", str(tmp_path / "c.json")])
+    assert code == 0
+    table = json.loads((tmp_path / "c.json").read_text())
+    assert table["steps"] == [250, 500]
+    assert table["pretrained"]["val_rot_err_deg"] == [60.0, 8.0]
+    assert table["no pretraining"]["val_trans_err_m"] == [0.3, 0.05]
+    assert table["runs"]["pretrained"] == str(tmp_path / "b")
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = capsys.readouterr().out
+    assert "| 500 | 20.0 / 5.0 | 8.0 / 1.0 |" in out
+
+
+def test_max_step_and_bad_runs(tmp_path, capsys):
+    _run(tmp_path / "a", [(250, 90.0, 0.3), (500, 20.0, 0.05)])
+    assert sorted(curves.read_curves(tmp_path / "a", max_step=300)["val_rot_err_deg"]) == [250]
+    assert curves.main([f"x={tmp_path / 'missing'}", "-o", str(tmp_path / "c.png")]) == 2
+    assert "no such metrics file" in capsys.readouterr().err
+    assert curves.main([str(tmp_path / "a"), "-o", str(tmp_path / "c.png")]) == 2
+    assert "expected LABEL=RUN_DIR" in capsys.readouterr().err
+    assert not (tmp_path / "c.png").exists()
