@@ -56,6 +56,7 @@ def shared_table(runs: dict[str, dict[str, dict[int, float]]]) -> dict:
 def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | None = None) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FormatStrFormatter
 
     fig = Figure(figsize=(10.0, 4.0), dpi=100)
     FigureCanvasAgg(fig)
@@ -67,6 +68,8 @@ def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | N
         ax.set_xlabel("training step")
         ax.set_ylabel(label)
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
     if title:
