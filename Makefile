@@ -16,7 +16,7 @@ help:
 	@echo "                                     models' poses on it, 5 benchmark trials, a table and pictures"
 	@echo "make test                            run the test suite (~1.5 min on 2 cores)"
 	@echo "make reproduce-ndf                   NDF mug: demos, embeddings, both models (~70 min), 100-trial evals"
-	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC (~50 min), Table 9 errors"
+	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC (~35 min), Table 9 errors"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16)"
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
@@ -82,7 +82,7 @@ results/ndf_mug_%.json: data/models/ndf_mug_grasp.pt data/models/ndf_mug_place.p
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,
 # 280 test pairs on the unseen ones, TAX-Pose GC at the budget settings below (batch 8, 1024 anchor points
 # instead of 16 and 1800), and E_R / E_t per category and goal in Table 9's averaging.
-PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 --set train.steps=1000 \
+PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 --set train.steps=1500 \
 	--set train.checkpoint_every=100 --set train.val_every=500 --set train.val_samples=16
 reproduce-partnet: results/partnet_gc.json
 data/partnet/all.h5:
