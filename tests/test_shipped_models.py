@@ -1,0 +1,64 @@
+"""The shipped NDF mug models (data/models/): small enough, loadable for their tasks, and trained.
+
+"Trained" is checked on a fresh place demo of an unseen test mug: with the mug moved by random rigid
+transforms, the shipped place model must put it back near its demo pose, in rotation and in the mean
+distance of its points from where they were (an untrained network is off by tens of degrees and decimetres).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from taxpose_cli import se3
+from taxpose_cli.checkpoint import load_checkpoint, models_dir, shipped_model
+from taxpose_cli.commands.predict import Predictor
+
+TASKS = ("ndf.mug_grasp", "ndf.mug_place")
+
+
+@pytest.fixture(autouse=True)
+def _real_models(monkeypatch):
+    monkeypatch.delenv("TAXPOSE_MODELS", raising=False)
+
+
+def test_shipped_models_fit_the_size_budget_and_load_for_their_tasks():
+    files = [shipped_model(t) for t in TASKS]
+    assert all(f.parent == models_dir() for f in files)
+    assert sum(f.stat().st_size for f in files) < 50e6
+    for task, f in zip(TASKS, files):
+        data = load_checkpoint(f, task)
+        assert data["task"] == task and "optimizer" not in data
+        assert all(v.dtype == torch.float16 for v in data["model"].values() if v.is_floating_point())
+
+
+def test_the_shipped_place_model_puts_a_moved_unseen_mug_back_on_the_peg(tmp_path_factory, monkeypatch):
+    from taxpose_ndf.demos import demo_seed, make_demo
+    from taxpose_ndf.objects import ObjectLibrary
+    from taxpose_ndf.scene import Scene
+
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+    scene = Scene("rack", 320, 240)
+    try:
+        demo, why = None, ""
+        for attempt in range(5):
+            demo, why = make_demo(scene, ObjectLibrary("mug"), "place", demo_seed(3, 0, attempt), split="test")
+            if demo is not None:
+                break
+        assert demo is not None, why
+    finally:
+        scene.close()
+    predictor = Predictor(shipped_model("ndf.mug_place"), "cpu", "auto", 0, "ndf.mug_place")
+    gen = torch.Generator().manual_seed(0)
+    action = torch.as_tensor(demo.action_points, dtype=torch.float64)
+    anchor = predictor.prepare(demo.anchor_points, "anchor", "anchor")
+    rot, drift = [], []
+    for R, t in zip(se3.random_rotation(4, generator=gen), se3.random_translation(4, 0.3, generator=gen)):
+        T = se3.make_transform(R, t)  # the mug moved away from its place on the peg
+        moved = se3.transform_points(T, action).numpy()
+        T_pred = torch.as_tensor(predictor.run(predictor.prepare(moved, "action", "action"), anchor, None))
+        rot.append(float(se3.rotation_error_deg(T_pred[:3, :3], se3.invert(T)[:3, :3])))
+        back = se3.transform_points(T_pred, torch.as_tensor(moved))  # where the prediction puts the mug
+        drift.append(float((back - action).norm(dim=-1).mean()))  # mean point distance from its demo place
+    assert np.median(rot) < 25.0 and np.median(drift) < 0.04, (rot, drift)
