@@ -12,8 +12,8 @@ SET ?=
 
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0) and test tools"
-	@echo "make demo                            the main job: install, then a small mug-hanging set, the shipped"
-	@echo "                                     models' poses on it, 5 benchmark trials, a table and pictures"
+	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
+	@echo "                                     trials with the shipped models, a table and pictures"
 	@echo "make test                            run the test suite (~1.5 min on 2 cores)"
 	@echo "make reproduce-ndf                   NDF mug: demos, embeddings, both models (~70 min), 100-trial evals"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC (~35 min), Table 9 errors"
@@ -36,6 +36,20 @@ demo: install
 	taxpose data generate ndf --object mug --phase place --split test -n 3 --seed 7 -o $(DEMO)/mug_place.h5
 	taxpose data info $(DEMO)/mug_place.h5
 	taxpose eval ndf --object mug --pose upright --trials 5 --seed 7 --render $(DEMO)/render -o $(DEMO)/results.json
+
+# planning speed first, so the last line is the model's `bench: train_step_s=... infer_ms=... peak_rss_mb=...`
+bench:
+	$(PYTHON) -m taxpose_cli.bench_plan
+	$(PYTHON) -m taxpose_cli.bench
+
+# Pipeline targets: files are targets, so `make` redoes only what is out of date.
+train: $(MODEL)
+$(MODEL): $(DATA)
+	taxpose train $(DATA) -o $(OUT) $(SET) $(if $(wildcard $(OUT)/checkpoints/last.pt),--resume,)
+
+predict: $(POSE)
+$(POSE): $(ACTION) $(ANCHOR) $(MODEL)
+	taxpose predict $(ACTION) $(ANCHOR) -m $(MODEL) -o $(POSE)
 
 # NDF mug (Table 8 and Table 7): 10 training demos per phase, 8 validation demos on the unseen test mugs,
 # SE(3)-invariant embeddings pretrained per category (App. E.2: mug on its 102 training instances, rack and
