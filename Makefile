@@ -42,10 +42,12 @@ bench:
 	$(PYTHON) -m taxpose_cli.bench_plan
 	$(PYTHON) -m taxpose_cli.bench
 
-# Pipeline targets: files are targets, so `make` redoes only what is out of date.
+# Pipeline targets: files are targets, so `make` redoes only what is out of date; a run directory that
+# holds a checkpoint is resumed ($(call resume,DIR)).
+resume = $(if $(wildcard $(1)/checkpoints/last.pt),--resume,)
 train: $(MODEL)
 $(MODEL): $(DATA)
-	taxpose train $(DATA) -o $(OUT) $(SET) $(if $(wildcard $(OUT)/checkpoints/last.pt),--resume,)
+	taxpose train $(DATA) -o $(OUT) $(SET) $(call resume,$(OUT))
 
 predict: $(POSE)
 $(POSE): $(ACTION) $(ANCHOR) $(MODEL)
@@ -76,7 +78,6 @@ data/emb/%.pt:
 # action and anchor embeddings of each phase: place = mug on rack, grasp = gripper on mug
 PRE_place = --pretrained-action data/emb/mug.pt --pretrained-anchor data/emb/rack.pt
 PRE_grasp = --pretrained-action data/emb/gripper.pt --pretrained-anchor data/emb/mug.pt
-resume = $(if $(wildcard $(1)/checkpoints/last.pt),--resume,)
 runs/mug_place/model.pt: data/emb/mug.pt data/emb/rack.pt
 runs/mug_grasp/model.pt: data/emb/gripper.pt data/emb/mug.pt
 runs/mug_%/model.pt: data/ndf/mug_%.h5 data/ndf/mug_%_val.h5
