@@ -53,61 +53,93 @@ predict: $(POSE)
 $(POSE): $(ACTION) $(ANCHOR) $(MODEL)
 	taxpose predict $(ACTION) $(ANCHOR) -m $(MODEL) -o $(POSE)
 
-# NDF mug (Table 8 and Table 7): 10 training demos per phase, 8 validation demos on the unseen test mugs,
-# SE(3)-invariant embeddings pretrained per category (App. E.2: mug on its 102 training instances, rack and
-# gripper on the test-time instance), a model per phase from them at the budget settings below (512 points
-# per object, 3000 steps: ~70 min each on 2 cores, two at once), the shipped float16 copies, 100-trial
-# evaluations upright and arbitrary; and the same models trained from scratch for 1000 steps, drawn
-# against the pretrained ones (results/pretrain_curves_<phase>.png).
-NDF_SET ?= --set sample.num_points=512 --set train.steps=3000 --set train.checkpoint_every=100 \
+# NDF (Table 8 and Table 7): per object and phase 10 training demos, 8 validation demos on the unseen test
+# instances; SE(3)-invariant embeddings pretrained per category (App. E.2: an object on its training
+# instances, rack, slab and gripper on the test-time instance); a model per phase from them at the budget
+# settings below (512 points per object; mug 3000 steps: ~70 min each on 2 cores, two at once; bowl and
+# bottle NDF_STEPS_<object>), the shipped float16 mug copies, 100-trial evaluations upright and arbitrary;
+# and the mug models trained from scratch for 1000 steps, drawn against the pretrained ones
+# (results/pretrain_curves_<phase>.png). `OMP_NUM_THREADS=1 make -j2 reproduce-ndf` trains two at once.
+NDF_SET ?= --set sample.num_points=512 --set train.checkpoint_every=100 \
 	--set train.val_every=250 --set train.val_samples=16
+NDF_STEPS_mug ?= 3000
+NDF_STEPS_bowl ?= 1200
+NDF_STEPS_bottle ?= 1200
 PRE_SET ?= --set train.num_points=512
-NDF_RESULTS = results/ndf_mug_upright.json results/ndf_mug_arbitrary.json \
+NDF_OBJECTS = mug bowl bottle
+NDF_RESULTS = $(foreach o,$(NDF_OBJECTS),results/ndf_$(o)_upright.json results/ndf_$(o)_arbitrary.json) \
 	results/pretrain_curves_place.png results/pretrain_curves_grasp.png
 reproduce-ndf: $(NDF_RESULTS)
 .SECONDARY:  # keep the datasets, embeddings, runs and models made on the way
 
-data/ndf/mug_%_val.h5:
-	taxpose data generate ndf --object mug --phase $* --split test -n 8 --seed 1 -o $@
-data/ndf/mug_%.h5:
-	taxpose data generate ndf --object mug --phase $* -n 10 --seed 0 -o $@
+# names: data/ndf/<object>_<phase>.h5, runs/<object>_<phase>/; obj = the object of a stem like bowl_grasp
+obj = $(word 1,$(subst _, ,$(1)))
+phase = $(word 2,$(subst _, ,$(1)))
+ANCHOR_mug = rack
+ANCHOR_bowl = slab
+ANCHOR_bottle = slab
+data/ndf/%_val.h5:
+	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) --split test -n 8 --seed 1 -o $@
+data/ndf/%.h5:
+	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) -n 10 --seed 0 -o $@
 data/emb/mug.pt:
 	taxpose pretrain --category mug -o $@ $(PRE_SET) --set train.steps=1500
 data/emb/%.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.steps=500
-# action and anchor embeddings of each phase: place = mug on rack, grasp = gripper on mug
-PRE_place = --pretrained-action data/emb/mug.pt --pretrained-anchor data/emb/rack.pt
-PRE_grasp = --pretrained-action data/emb/gripper.pt --pretrained-anchor data/emb/mug.pt
-runs/mug_place/model.pt: data/emb/mug.pt data/emb/rack.pt
-runs/mug_grasp/model.pt: data/emb/gripper.pt data/emb/mug.pt
-runs/mug_%/model.pt: data/ndf/mug_%.h5 data/ndf/mug_%_val.h5
-	taxpose train data/ndf/mug_$*.h5 --val data/ndf/mug_$*_val.h5 -o runs/mug_$* $(NDF_SET) $(PRE_$*) \
-	$(call resume,runs/mug_$*)
-runs/mug_%_scratch/model.pt: data/ndf/mug_%.h5 data/ndf/mug_%_val.h5
-	taxpose train data/ndf/mug_$*.h5 --val data/ndf/mug_$*_val.h5 -o runs/mug_$*_scratch $(NDF_SET) \
-	--set train.steps=1000 $(call resume,runs/mug_$*_scratch)
+# action and anchor embeddings of each phase: place = object on its rack or slab, grasp = gripper on object
+pre_place = --pretrained-action data/emb/$(1).pt --pretrained-anchor data/emb/$(ANCHOR_$(1)).pt
+pre_grasp = --pretrained-action data/emb/gripper.pt --pretrained-anchor data/emb/$(1).pt
+# the mug's evaluated models are the shipped float16 copies; bowl and bottle are evaluated from their runs
+ndf_model = $(if $(filter mug,$(1)),data/models/ndf_mug_$(2).pt,runs/$(1)_$(2)/model.pt)
+data/models/ndf_%.pt: runs/%/model.pt
+	taxpose export $< -o $@
+define ndf_rules
+runs/$(1)_place/model.pt: data/emb/$(1).pt data/emb/$(ANCHOR_$(1)).pt
+runs/$(1)_grasp/model.pt: data/emb/gripper.pt data/emb/$(1).pt
+results/ndf_$(1)_%.json: $(call ndf_model,$(1),grasp) $(call ndf_model,$(1),place)
+	taxpose eval ndf --object $(1) --pose $$* --trials 100 --seed 0 --workers 2 \
+	--grasp-model $(call ndf_model,$(1),grasp) --place-model $(call ndf_model,$(1),place) -o $$@
+endef
+$(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
+runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
+	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_SET) \
+	--set train.steps=1000 $(call resume,runs/$*_scratch)
+runs/%/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
+	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$* $(NDF_SET) \
+	--set train.steps=$(NDF_STEPS_$(call obj,$*)) $(call pre_$(call phase,$*),$(call obj,$*)) $(call resume,runs/$*)
 results/pretrain_curves_%.png: runs/mug_%/model.pt runs/mug_%_scratch/model.pt
 	$(PYTHON) -m taxpose_cli.curves "from scratch=runs/mug_$*_scratch" "pretrained embeddings=runs/mug_$*" \
 	--max-step 1000 --title "ndf.mug_$*: validation on unseen mugs" -o $@ --json results/pretrain_curves_$*.json
-data/models/ndf_mug_%.pt: runs/mug_%/model.pt
-	taxpose export $< -o $@
-results/ndf_mug_%.json: data/models/ndf_mug_grasp.pt data/models/ndf_mug_place.pt
-	taxpose eval ndf --object mug --pose $* --trials 100 --seed 0 --workers 2 -o $@
 
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,
-# 280 test pairs on the unseen ones, TAX-Pose GC at the budget settings below (batch 8, 1024 anchor points
-# instead of 16 and 1800), and E_R / E_t per category and goal in Table 9's averaging.
-PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 --set train.steps=1500 \
+# 280 test pairs on the unseen ones; TAX-Pose GC at the budget settings below (batch 8, 1024 anchor points
+# instead of 16 and 1800); a TAX-Pose model per goal on 250 pairs of its goal (PN_GOAL_STEPS); the Goal
+# Flow baseline on the goal-conditioned pairs; E_R / E_t per category and goal in Table 9's averaging.
+PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 \
 	--set train.checkpoint_every=100 --set train.val_every=500 --set train.val_samples=16
-reproduce-partnet: results/partnet_gc.json
+PN_GOALS = in on left right
+PN_GOAL_STEPS ?= 500
+GF_STEPS ?= 800
+reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 -o $@
 data/partnet/all_test.h5:
 	taxpose data generate partnet --goal all -n 280 --split test --seed 1 -o $@
+data/partnet/goal_%.h5:
+	taxpose data generate partnet --goal $* -n 250 --seed 0 -o $@
 runs/partnet_gc/model.pt: data/partnet/all.h5
-	taxpose train $< -o runs/partnet_gc $(PN_SET) $(call resume,runs/partnet_gc)
+	taxpose train $< -o runs/partnet_gc $(PN_SET) --set train.steps=1500 $(call resume,runs/partnet_gc)
+runs/partnet_%/model.pt: data/partnet/goal_%.h5
+	taxpose train $< -o runs/partnet_$* $(PN_SET) --set train.steps=$(PN_GOAL_STEPS) $(call resume,runs/partnet_$*)
+runs/partnet_goal_flow/model.pt: data/partnet/all.h5
+	taxpose train $< -o runs/partnet_goal_flow $(PN_SET) --method goal-flow \
+	--set train.steps=$(GF_STEPS) $(call resume,runs/partnet_goal_flow)
 results/partnet_gc.json: runs/partnet_gc/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< --data data/partnet/all_test.h5 -o $@
+results/partnet_goal_flow.json: runs/partnet_goal_flow/model.pt data/partnet/all_test.h5
+	taxpose eval partnet -m $< --data data/partnet/all_test.h5 -o $@
+results/partnet_per_goal.json: $(foreach g,$(PN_GOALS),runs/partnet_$(g)/model.pt) data/partnet/all_test.h5
+	taxpose eval partnet $(foreach g,$(PN_GOALS),-m runs/partnet_$(g)/model.pt) --data data/partnet/all_test.h5 -o $@
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

@@ -138,6 +138,37 @@ def test_goal_conditioned_and_goal_flow_models(cli, tmp_path):
     assert res["method"] == "goal-flow" and res["pairs"] == 2
 
 
+def test_per_goal_models_evaluate_together(cli, tmp_path):
+    data = _pairs(tmp_path / "test.h5", np.random.default_rng(2))
+    m_in = _taxpose_checkpoint(tmp_path / "in.pt", "partnet.in")
+    m_right = _taxpose_checkpoint(tmp_path / "right.pt", "partnet.right")
+    runs = {}
+    for name, models in (("in", [m_in]), ("right", [m_right]), ("both", [m_in, m_right])):
+        flags = [x for m in models for x in ("-m", m)]
+        r = cli("eval", "partnet", *flags, "--data", data, "-o", tmp_path / f"{name}.json", "--device", "cpu",
+                "--precision", "fp32")
+        assert r.exit_code == 0, r.output
+        runs[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    both = runs["both"]
+    assert both["method"] == "taxpose per goal" and set(both["model"]) == {"in", "right"}
+    assert both["pairs"] == 3 and set(both["per_goal"]) == {"in", "right"}  # the "on" pair has no model
+    alone = {r["index"]: r["transform"] for name in ("in", "right") for r in runs[name]["results"]}
+    assert {r["index"]: r["transform"] for r in both["results"]} == pytest.approx(alone)  # each goal's own model
+    assert both["average"]["rot_err_deg"] == pytest.approx(
+        (runs["in"]["average"]["rot_err_deg"] + runs["right"]["average"]["rot_err_deg"]) / 2)
+
+
+def test_models_that_cannot_combine_are_refused(cli, tmp_path):
+    data = _pairs(tmp_path / "test.h5", np.random.default_rng(3))
+    m_in = _taxpose_checkpoint(tmp_path / "in.pt", "partnet.in")
+    twice = cli("eval", "partnet", "-m", m_in, "-m", m_in, "--data", data, "-o", tmp_path / "x.json")
+    assert twice.exit_code != 0 and "second model for the goal 'in'" in twice.output
+    gc = _taxpose_checkpoint(tmp_path / "gc.pt", "partnet.gc", GOALS)
+    mixed = cli("eval", "partnet", "-m", m_in, "-m", gc, "--data", data, "-o", tmp_path / "y.json")
+    assert mixed.exit_code != 0 and "only per-goal models combine" in mixed.output
+    assert not (tmp_path / "x.json").exists() and not (tmp_path / "y.json").exists()
+
+
 def test_eval_makes_its_own_test_pairs(cli, tmp_path):
     model = _taxpose_checkpoint(tmp_path / "model.pt", "partnet.on")
     out = tmp_path / "r.json"

@@ -20,7 +20,9 @@ PAPER_ORDER = ("microwave", "dishwasher", "oven", "fridge", "table", "washingmac
 
 
 def evaluate(
-    model: Path = typer.Option(..., "--model", "-m", help="Checkpoint (model.pt of `taxpose train`)."),
+    model: list[Path] = typer.Option(..., "--model", "-m", help="Checkpoint (model.pt of `taxpose train`); repeat "
+                                                               "it with one per-goal model each to evaluate "
+                                                               "them together (each on its goal's pairs)."),
     data: Optional[Path] = typer.Option(None, "--data", help="HDF5 test pairs (`taxpose data generate partnet "
                                                             "--split test`); without it they are made here."),
     out: str = typer.Option("results.json", "--out", "-o", help="results.json path, or - for stdout."),
@@ -41,6 +43,7 @@ def evaluate(
       taxpose eval partnet -m runs/pm_in/model.pt --data data/partnet/test_in.h5 -o results.json
       taxpose eval partnet -m runs/pm_gc/model.pt --goal all -n 500 -o gc.json
       taxpose eval partnet -m runs/goal_flow/model.pt --method goal-flow --data test.h5
+      taxpose eval partnet -m runs/pm_in/model.pt -m runs/pm_on/model.pt --data test.h5
     """
     import json
     import tempfile
@@ -49,7 +52,8 @@ def evaluate(
 
     from taxpose_cli.checkpoint import load_checkpoint
 
-    load_checkpoint(model)  # refuse a bad checkpoint before rendering anything
+    for path in model:
+        load_checkpoint(path)  # refuse a bad checkpoint before rendering anything
     with tempfile.TemporaryDirectory() as tmp:
         if data is None:  # rendered before the model is built: forked workers never inherit torch's threads
             from taxpose_partnet.demos import Settings
@@ -59,7 +63,7 @@ def evaluate(
             settings = Settings(goal=goal, split="test", n=n, seed=seed,
                                 objects=str(objects.resolve()) if objects else None)
             write(data, settings, list(range(n)), workers)
-        results = run(load_method(model, method, device, precision, seed), data)
+        results = run([load_method(path, method, device, precision, seed) for path in model], data)
     if not results["results"]:
         raise TaxposeError(data, "no pair of the dataset matches the model's goal")
     print_tables(results)
@@ -74,8 +78,36 @@ def evaluate(
 class _Method:
     """A loaded model behind one interface: ``predict(P_a, P_b, goal_name | None) -> (4, 4) numpy``."""
 
-    def __init__(self, name, predict, goal_names, info, task):
+    def __init__(self, name, predict, goal_names, info, task, path=None):
         self.name, self.predict, self.goal_names, self.info, self.task = name, predict, goal_names, info, task
+        self.path = path
+
+    @property
+    def only(self) -> str | None:
+        """The one goal a per-goal model (task ``partnet.<goal>``) answers; None for a goal-conditioned one."""
+        if self.goal_names or not self.task.startswith("partnet."):
+            return None
+        goal = self.task.split(".", 1)[1]
+        return None if goal == "gc" else goal
+
+
+def route(models: list[_Method]) -> dict:
+    """Goal → the model that answers its pairs (key None: every goal). Several models must be per-goal
+    ones of distinct goals of one method (TAX-Pose per goal, Table 9's first row)."""
+    from taxpose_cli.errors import TaxposeError
+
+    if len(models) == 1:
+        return {models[0].only: models[0]}
+    table = {}
+    for m in models:
+        if m.only is None:
+            raise TaxposeError(m.path, f"answers every goal (task {m.task}); only per-goal models combine")
+        if m.only in table:
+            raise TaxposeError(m.path, f"is a second model for the goal {m.only!r}")
+        if m.name != models[0].name:
+            raise TaxposeError(m.path, f"is a {m.name} model; {models[0].path} is {models[0].name}")
+        table[m.only] = m
+    return table
 
 
 def load_method(path: Path, method: str, device: str, precision: str, seed: int) -> _Method:
@@ -97,10 +129,10 @@ def load_method(path: Path, method: str, device: str, precision: str, seed: int)
         g = pr.goal_index(goal) if conditioned else None
         return pr.run(pr.prepare(P_a, "action", "action"), pr.prepare(P_b, "anchor", "anchor"), g)
 
-    return _Method(found, predict, pr.goal_names if conditioned else [], pr.model_info, pr.model_info["task"])
+    return _Method(found, predict, pr.goal_names if conditioned else [], pr.model_info, pr.model_info["task"], path)
 
 
-def run(model: _Method, data: Path) -> dict:
+def run(models: list[_Method], data: Path) -> dict:
     """Predict every pair of ``data`` and aggregate (the results.json object)."""
     import numpy as np
     import torch
@@ -112,14 +144,15 @@ def run(model: _Method, data: Path) -> dict:
     ds = Dataset(data)
     names = ds.info.goal_names
     file_goal = ds.info.generator.get("goal")
-    only = model.task.split(".", 1)[1] if model.task.startswith("partnet.") and not model.goal_names else None
+    table = route(models)
     records = []
     with Progress(transient=True) as bar:
         job = bar.add_task("eval", total=len(ds))
         for i, demo in enumerate(ds):
             bar.advance(job)
             goal = names[demo.goal] if names and demo.goal >= 0 else file_goal
-            if demo.transform is None or (only not in (None, "gc") and goal != only):
+            model = table.get(goal, table.get(None))
+            if demo.transform is None or model is None:
                 continue
             T = model.predict(demo.action_points, demo.anchor_points, goal if model.goal_names else None)
             T_gt, T_p = torch.as_tensor(demo.transform), torch.as_tensor(np.asarray(T))
@@ -129,7 +162,11 @@ def run(model: _Method, data: Path) -> dict:
                             "rot_err_deg": float(se3.rotation_error_deg(T_p[:3, :3], T_gt[:3, :3])),
                             "trans_err_m": float(se3.translation_error(T_p[:3, 3], T_gt[:3, 3])),
                             "transform": np.asarray(T).tolist()})
-    return {"method": model.name, "model": model.info, "data": str(data), "pairs": len(records),
+    if len(models) == 1:
+        name, info = models[0].name, models[0].info
+    else:
+        name, info = f"{models[0].name} per goal", {g: m.info for g, m in table.items()}
+    return {"method": name, "model": info, "data": str(data), "pairs": len(records),
             "metrics": {"rot_err_deg": "E_R: geodesic angle of R_pred^T R_gt, degrees",
                         "trans_err_m": "E_t: L2 distance of the translations, metres"},
             "averaging": "cell = mean over a (goal, category)'s pairs; per goal = mean of its cells over categories; "
