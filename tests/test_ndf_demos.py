@@ -143,3 +143,35 @@ def test_generate_refuses_bad_input(tmp_path):
         assert message in result.output
     result = runner.invoke(_app(), ["generate", "--object", "teapot", "--phase", "place", "-o", str(tmp_path / "y.h5")])
     assert result.exit_code == 2 and "unknown object" in result.output
+
+
+def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation():
+    """A bowl's grasp side is set by the world (the rim facing the robot), not by the bowl's symmetric
+    cloud: the bowl_grasp defaults must keep it there in every training sample; the mug's yawed anchor
+    (the same sampler, its own defaults) carries it round the rim."""
+    from taxpose_cli import se3
+    from taxpose_cli.config import resolve
+    from taxpose_cli.samples import PairSampler
+
+    scene = Scene("slab", W, H)
+    try:
+        lib = ObjectLibrary("bowl")
+        for attempt in range(5):
+            demo, why = make_demo(scene, lib, "grasp", demo_seed(0, 0, attempt))
+            if demo is not None:
+                break
+        assert demo is not None, why
+    finally:
+        scene.close()
+    tasks = {t.name: t for t in taxpose_ndf.plugin.tasks}
+
+    def sides(task: str) -> np.ndarray:
+        # without the occlusion augmentation, whose cuts move the anchor's centroid
+        cfg = resolve(tasks[task].train_defaults, None, ["sample.num_points=128", "sample.occlude_anchor=false"])
+        b = PairSampler([demo], cfg.sample, seed=0).batch(32)
+        goal = se3.transform_points(b.T_gt.double(), b.P_a.double()).mean(1) - b.P_b.double().mean(1)
+        d = goal[:, :2] / goal[:, :2].norm(dim=1, keepdim=True)  # horizontal direction hand ← bowl centre
+        return np.degrees(np.arccos(np.clip(d.numpy() @ np.array([-1.0, 0.0]), -1, 1)))  # angle from world −x
+
+    assert sides("ndf.bowl_grasp").max() < 10.0
+    assert sides("ndf.mug_grasp").max() > 90.0

@@ -21,16 +21,26 @@ OBJECTS = ("mug", "bowl", "bottle")
 ANCHORS = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 
 
-def _defaults(phase: str) -> dict:
+SYMMETRIC = ("bowl", "bottle")  # bodies of revolution: a yaw about their axis is invisible in their cloud
+
+
+def _defaults(phase: str, obj: str = "mug") -> dict:
     """The authors' NDF training recipe (../shared/notes/reference-model.md): 1024 points, Adam 1e-4, batch 8,
     action rotated up to 180° about any axis, anchor yaw only, translations up to 0.5 m, occlusion of the
     object's cloud (the action for place, the anchor for grasp); importance weights softmax(sigmoid/0.1)
-    for grasp, L1-normalised sigmoid for place."""
+    for grasp, L1-normalised sigmoid for place.
+
+    Grasping a symmetric object (bowl, bottle), the anchor is not yawed: the demos take the rim or the body
+    from the robot's side (world −x / −y), a side the object's own cloud cannot show, so a yawed anchor
+    would carry the grasp to a side the network cannot see and its targets would average over the rim.
+    Unyawed, the world frame names the side, as it does in the demos and at test time."""
     d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
          "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
     if phase == "grasp":
         d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
+        if obj in SYMMETRIC:
+            d["sample.anchor_rotation"] = "none"
     else:
         d.update({"model.weights": "l1_sigmoid", "sample.occlude_action": True})
     return d
@@ -40,7 +50,7 @@ def _tasks() -> list[Task]:
     tasks = []
     for obj in OBJECTS:
         tasks.append(Task(f"ndf.{obj}_grasp", f"grasp a {obj} (the open gripper around its "
-                          f"{'side' if obj == 'bottle' else 'rim'})", "gripper", obj, _defaults("grasp")))
+                          f"{'side' if obj == 'bottle' else 'rim'})", "gripper", obj, _defaults("grasp", obj)))
         where = "hang a mug on the rack's peg" if obj == "mug" else f"stand a {obj} on the slab"
         tasks.append(Task(f"ndf.{obj}_place", where, obj, ANCHORS[obj], _defaults("place")))
     return tasks
