@@ -83,13 +83,17 @@ def test_a_demo_is_remade_alone_from_its_seed(rack_scene):
     assert first.seed == seed and first.anchor_id == "rack" and first.action_points.shape == (CLOUD_POINTS, 3)
 
 
-def test_a_grasp_demo_has_the_open_gripper_around_the_rim(rack_scene):
-    lib = ObjectLibrary("mug")
+def _first_demo(scene, lib, phase: str, dataset_seed: int):
+    """The first demo of a dataset seed that passes its check (generation retries the same way)."""
     for attempt in range(5):
-        demo, why = make_demo(rack_scene, lib, "grasp", demo_seed(1, 0, attempt))
+        demo, why = make_demo(scene, lib, phase, demo_seed(dataset_seed, 0, attempt))
         if demo is not None:
-            break
-    assert demo is not None, why
+            return demo
+    pytest.fail(why)
+
+
+def test_a_grasp_demo_has_the_open_gripper_around_the_rim(rack_scene):
+    demo = _first_demo(rack_scene, ObjectLibrary("mug"), "grasp", 1)
     assert demo.action_id == "panda_gripper" and demo.anchor_id.startswith("mug_")
     # the fingers reach below the rim: the gripper's lowest points are below the mug's highest
     assert demo.action_points[:, 2].min() < demo.anchor_points[:, 2].max()
@@ -155,12 +159,7 @@ def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation
 
     scene = Scene("slab", W, H)
     try:
-        lib = ObjectLibrary("bowl")
-        for attempt in range(5):
-            demo, why = make_demo(scene, lib, "grasp", demo_seed(0, 0, attempt))
-            if demo is not None:
-                break
-        assert demo is not None, why
+        demo = _first_demo(scene, ObjectLibrary("bowl"), "grasp", 0)
     finally:
         scene.close()
     tasks = {t.name: t for t in taxpose_ndf.plugin.tasks}
