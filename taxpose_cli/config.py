@@ -38,6 +38,10 @@ class SampleConfig:
     anchor_rotation: str = "so3"  # T_β rotation
     anchor_max_angle_deg: float = 180.0
     anchor_max_translation: float = 0.5
+    # "z": the action is a body of revolution about the demo frame's vertical through its centroid (a bowl or
+    # bottle standing in its demo), so each sample's ground truth is the least rotation among the equally
+    # right ones (samples.least_rotation_about_axis); "none": as drawn
+    action_symmetry: str = "none"
     occlude_action: bool = False  # occlusion augmentation of the action cloud
     occlude_anchor: bool = False
     ball_prob: float = 0.5  # remove a ball around a random point
@@ -56,12 +60,14 @@ class SampleConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"sample.{name} = {getattr(self, name)}; expected ≥ 0 (0 = sample.num_points)")
 
-    def points(self, role: str) -> int:
-        """Points per cloud of ``role`` ("action" or "anchor")."""
-        return getattr(self, f"{role}_points") or self.num_points
         for name in ("ball_prob", "plane_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"sample.{name} = {getattr(self, name)}; expected a probability")
+        _check_choice("sample.action_symmetry", self.action_symmetry, ("none", "z"))
+
+    def points(self, role: str) -> int:
+        """Points per cloud of ``role`` ("action" or "anchor")."""
+        return getattr(self, f"{role}_points") or self.num_points
 
 
 @dataclass

@@ -39,6 +39,25 @@ def random_transforms(n: int, mode: str, max_angle_deg: float, max_translation: 
     return se3.make_transform(R, se3.random_translation(n, max_translation, gen))
 
 
+def least_rotation_about_axis(T_gt: torch.Tensor, T_alpha: torch.Tensor) -> torch.Tensor:
+    """The ground truth of a symmetric action: (B, 4, 4) T_gt · T_α · S_θ · T_α⁻¹ at the θ of least rotation.
+
+    If the demo's action (centred on its mean) is a body of revolution about z, every
+    S_θ = rotation by θ about z leaves it unchanged, so T_β T_demo S_θ T_α⁻¹ = T_gt T_α S_θ T_α⁻¹ is as right
+    as T_gt for every θ, and the action's cloud cannot tell them apart: a sampled θ would be noise the network
+    has to average. The member whose rotation angle is least is a function of what the clouds show (it is
+    the same for T_α and T_α S_φ), so it is the one to learn. Its rotation R_gt R_α R_z(θ) R_αᵀ has the trace
+    tr(R_z(θ) M) with M = R_αᵀ R_gt R_α, = cos θ (M₀₀ + M₁₁) + sin θ (M₀₁ − M₁₀) + M₂₂, greatest at
+    θ = atan2(M₀₁ − M₁₀, M₀₀ + M₁₁).
+    """
+    R_a = T_alpha[:, :3, :3]
+    M = R_a.transpose(1, 2) @ T_gt[:, :3, :3] @ R_a
+    theta = torch.atan2(M[:, 0, 1] - M[:, 1, 0], M[:, 0, 0] + M[:, 1, 1])
+    S = se3.make_transform(se3.axis_angle_to_matrix(T_gt.new_tensor([0.0, 0.0, 1.0]).expand(len(theta), 3),
+                                                     theta), T_gt.new_zeros(len(theta), 3))
+    return T_gt @ T_alpha @ S @ se3.invert(T_alpha)
+
+
 class PairSampler:
     """Draws batches of augmented (action, anchor) pairs from a list of demos."""
 
@@ -113,6 +132,8 @@ class PairSampler:
         P_a = se3.transform_points(T_alpha, torch.from_numpy(P_a).double())
         P_b = se3.transform_points(T_beta, torch.from_numpy(P_b).double())
         T_gt = T_beta @ torch.from_numpy(np.stack(T_demo)) @ se3.invert(T_alpha)  # T_β T_demo T_α⁻¹
+        if cfg.action_symmetry == "z":
+            T_gt = least_rotation_about_axis(T_gt, T_alpha)
         return Batch(P_a.float(), P_b.float(), T_gt.float(), torch.tensor(goals, dtype=torch.long))
 
     def state_dict(self) -> dict:

@@ -33,7 +33,9 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
     Grasping a symmetric object (bowl, bottle), the anchor is not yawed: the demos take the rim or the body
     from the robot's side (world −x / −y), a side the object's own cloud cannot show, so a yawed anchor
     would carry the grasp to a side the network cannot see and its targets would average over the rim.
-    Unyawed, the world frame names the side, as it does in the demos and at test time."""
+    Unyawed, the world frame names the side, as it does in the demos and at test time. Placing one, the
+    object's spin about its own axis is as invisible and as irrelevant: its demos stand it at any yaw, so
+    each sample's ground truth is the least rotation that stands it there (``sample.action_symmetry``)."""
     d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
          "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
@@ -43,6 +45,8 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
             d["sample.anchor_rotation"] = "none"
     else:
         d.update({"model.weights": "l1_sigmoid", "sample.occlude_action": True})
+        if obj in SYMMETRIC:
+            d["sample.action_symmetry"] = "z"
     return d
 
 
@@ -52,7 +56,7 @@ def _tasks() -> list[Task]:
         tasks.append(Task(f"ndf.{obj}_grasp", f"grasp a {obj} (the open gripper around its "
                           f"{'side' if obj == 'bottle' else 'rim'})", "gripper", obj, _defaults("grasp", obj)))
         where = "hang a mug on the rack's peg" if obj == "mug" else f"stand a {obj} on the slab"
-        tasks.append(Task(f"ndf.{obj}_place", where, obj, ANCHORS[obj], _defaults("place")))
+        tasks.append(Task(f"ndf.{obj}_place", where, obj, ANCHORS[obj], _defaults("place", obj)))
     return tasks
 
 
