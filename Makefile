@@ -15,8 +15,10 @@ help:
 	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
 	@echo "                                     trials with the shipped models, a table and pictures"
 	@echo "make test                            run the test suite (~1.5 min on 2 cores)"
-	@echo "make reproduce-ndf                   NDF mug: demos, embeddings, both models (~70 min), 100-trial evals"
-	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC (~35 min), Table 9 errors"
+	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
+	@echo "                                     (mug ~70 min each, bowl/bottle ~30), 100-trial evals (~5 h on 2 cores)"
+	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
+	@echo "                                     errors (~2 h on 2 cores)"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16)"
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
@@ -123,7 +125,7 @@ PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 \
 	--set train.checkpoint_every=100 --set train.val_every=500 --set train.val_samples=16
 PN_GOALS = in on left right
 PN_GOAL_STEPS ?= 500
-GF_STEPS ?= 800
+GF_STEPS ?= 600
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 -o $@

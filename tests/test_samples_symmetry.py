@@ -68,3 +68,9 @@ def test_the_sampler_applies_it_only_when_asked():
     assert (_angle(z.T_gt.double()) < _angle(none.T_gt.double()) - 1.0).any()
     with pytest.raises(ValueError, match="action_symmetry"):
         SampleConfig(action_symmetry="y")
+
+
+def test_occlusion_probabilities_are_checked():
+    for name in ("ball_prob", "plane_prob"):
+        with pytest.raises(ValueError, match=f"sample.{name}.*probability"):
+            SampleConfig(**{name: 1.5})
