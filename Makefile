@@ -67,6 +67,8 @@ NDF_SET ?= --set sample.num_points=512 --set train.checkpoint_every=100 \
 NDF_STEPS_mug ?= 3000
 NDF_STEPS_bowl ?= 1200
 NDF_STEPS_bottle ?= 1200
+# bowl grasp at 1200 steps: Overall 0.89 upright; resumed to 2000: 0.95 (constant LR, so the same as one run)
+NDF_STEPS_bowl_grasp ?= 2000
 # the measured bowl place model was trained before the symmetric ground truth (sample.action_symmetry,
 # now the default of bowl and bottle place) and worked without it; pinned so that this remakes what was measured
 NDF_PIN_bowl_place ?= --set sample.action_symmetry=none
@@ -111,7 +113,8 @@ runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	--set train.steps=1000 $(call resume,runs/$*_scratch)
 runs/%/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$* $(NDF_SET) \
-	--set train.steps=$(NDF_STEPS_$(call obj,$*)) $(call pre_$(call phase,$*),$(call obj,$*)) $(NDF_PIN_$*) \
+	--set train.steps=$(or $(NDF_STEPS_$*),$(NDF_STEPS_$(call obj,$*))) $(call pre_$(call phase,$*),$(call obj,$*)) \
+	$(NDF_PIN_$*) \
 	$(call resume,runs/$*)
 results/pretrain_curves_%.png: runs/mug_%/model.pt runs/mug_%_scratch/model.pt
 	$(PYTHON) -m taxpose_cli.curves "from scratch=runs/mug_$*_scratch" "pretrained embeddings=runs/mug_$*" \
