@@ -20,7 +20,7 @@ from taxpose_cli.losses import LossConfig
 from taxpose_cli.model.goal_flow import GoalFlowConfig
 from taxpose_cli.model.taxpose import ModelConfig
 
-ROTATION_MODES = ("so3", "yaw", "none")
+ROTATION_MODES = ("so3", "yaw", "tilt", "none")
 
 
 @dataclass
@@ -32,7 +32,9 @@ class SampleConfig:
     anchor_points: int = 0  # points of the anchor cloud; 0 = num_points (PartNet-Mobility: 1800)
     sampling: str = "fps"  # "fps" (farthest-point) or "random"
     fps_variants: int = 8  # FPS results cached per un-occluded cloud (random starts), reused
-    action_rotation: str = "so3"  # T_α rotation: "so3" (uniform up to the max angle), "yaw", "none"
+    # T_α rotation: "so3" (uniform up to the max angle), "yaw" (about z), "tilt" (about a random horizontal
+    # axis, angle uniform up to the max: a body of revolution seen at any lean, never spun), "none"
+    action_rotation: str = "so3"
     action_max_angle_deg: float = 180.0
     action_max_translation: float = 0.5  # metres, random direction
     anchor_rotation: str = "so3"  # T_β rotation

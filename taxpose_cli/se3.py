@@ -92,6 +92,17 @@ def random_yaw(
     return axis_angle_to_matrix(axis, angle)
 
 
+def random_tilt(
+    n: int, max_angle: float = math.pi / 2, generator: torch.Generator | None = None, dtype=torch.float64
+) -> torch.Tensor:
+    """Rotations (n, 3, 3) about a uniformly random horizontal axis (in the xy-plane) by angles uniform in
+    [0, max_angle]: they tip +z away from vertical in any direction and never spin about z alone."""
+    phi = torch.rand(n, generator=generator, dtype=dtype) * (2 * math.pi)
+    angle = torch.rand(n, generator=generator, dtype=dtype) * max_angle
+    axis = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)], -1)
+    return axis_angle_to_matrix(axis, angle)
+
+
 def random_translation(
     n: int, max_norm: float, generator: torch.Generator | None = None, dtype=torch.float64
 ) -> torch.Tensor:

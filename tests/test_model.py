@@ -66,20 +66,70 @@ def test_prediction_does_not_depend_on_point_order():
     with torch.no_grad():
         out = model(P_a, P_b)
         out_p = model(P_a[:, perm_a], P_b[:, perm_b])
-    assert torch.allclose(out.T_ab, out_p.T_ab, atol=1e-5)
-    assert torch.allclose(out.V_a[:, perm_a], out_p.V_a, atol=1e-5)
+    assert torch.allclose(out.V_a[:, perm_a], out_p.V_a, atol=1e-6)
+    assert torch.allclose(out.V_b[:, perm_b], out_p.V_b, atol=1e-6)
+    # the untrained model's correspondences are near-constant, so its SVD amplifies the summation order's
+    # float rounding (1e-7 in V) about a hundredfold
+    assert torch.allclose(out.T_ab, out_p.T_ab, atol=5e-5)
 
 
 def test_outputs_shapes_and_normalisation():
     model = TAXPose(ModelConfig(**SMALL)).eval()
     P_a, P_b = clouds(3, n=40, m=70)
     with torch.no_grad():
-        out = model(P_a, P_b)
+        out = model(P_a, P_b, need_weights=True)
     assert out.T_ab.shape == (2, 4, 4) and out.V_a.shape == (2, 40, 3) and out.V_b.shape == (2, 70, 3)
     assert out.attn_ab.shape == (2, 40, 70) and out.attn_ba.shape == (2, 70, 40)
     assert torch.allclose(out.attn_ab.sum(-1), torch.ones(2, 40), atol=1e-5)
     assert torch.allclose(out.w_a.sum(-1), torch.ones(2), atol=1e-5)
     assert se3.is_rigid(out.T_ab)
+
+
+def _run(model, P_a, P_b, T_gt, precision: str, need_weights: bool):
+    from taxpose_cli.model.taxpose import precision_context
+
+    model.zero_grad()
+    with precision_context("cpu", precision):
+        out = model(P_a, P_b, need_weights=need_weights)
+        loss = taxpose_loss(out, T_gt, P_a, P_b, LossConfig()).total
+    loss.backward()
+    return out, torch.cat([p.grad.flatten() for p in model.parameters()])
+
+
+def _carried_setup():
+    torch.manual_seed(3)
+    model = TAXPose(ModelConfig(**SMALL)).train()
+    P_a, P_b = clouds(5, n=40, m=70)
+    P_b = P_b + torch.tensor([2.0, -1.0, 0.5])  # far from the origin: the carried points are centred
+    T_gt = se3.make_transform(se3.random_rotation(2, dtype=torch.float32), torch.randn(2, 3))
+    return model, P_a, P_b, T_gt
+
+
+def test_carried_correspondences_equal_the_weights_path():
+    """Without need_weights the soft correspondences ride through the fused attention (no (N, M) weights):
+    the same V, T_ab and gradients as W_AB · P_B from the explicit weights."""
+    model, P_a, P_b, T_gt = _carried_setup()
+    ref, g_ref = _run(model, P_a, P_b, T_gt, "fp32", True)
+    got, g_got = _run(model, P_a, P_b, T_gt, "fp32", False)
+    assert got.attn_ab is None and ref.attn_ab is not None
+    for a, b in ((got.V_a, ref.V_a), (got.V_b, ref.V_b), (got.T_ab, ref.T_ab)):
+        assert (a - b).abs().max() < 1e-5, (a - b).abs().max()
+    assert (g_got - g_ref).norm() / g_ref.norm() < 1e-4
+
+
+def test_carried_correspondences_in_bf16_are_as_close_to_fp32_as_the_weights_path():
+    """Under bf16 both paths differ from fp32 (the attention itself runs in bf16); the carried one no more
+    than the explicit weights do (its sums come out of the kernel rounded to bf16)."""
+    model, P_a, P_b, T_gt = _carried_setup()
+    ref, g_ref = _run(model, P_a, P_b, T_gt, "fp32", True)
+    runs = {need: _run(model, P_a, P_b, T_gt, "bf16", need) for need in (True, False)}
+    (w, g_w), (c, g_c) = runs[True], runs[False]
+    for name in ("V_a", "V_b", "T_ab"):
+        e_w = (getattr(w, name) - getattr(ref, name)).abs().max().item()
+        e_c = (getattr(c, name) - getattr(ref, name)).abs().max().item()
+        assert e_c < 1.5 * e_w + 2e-3, (name, e_c, e_w)
+    rel = lambda g: ((g - g_ref).norm() / g_ref.norm()).item()
+    assert rel(g_c) < 1.5 * rel(g_w) + 0.01, (rel(g_c), rel(g_w))
 
 
 def test_switches_change_the_architecture():

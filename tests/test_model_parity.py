@@ -322,13 +322,15 @@ def test_heads_and_transformer_bf16_smoke():
 
 
 @pytest.mark.parametrize("n", [96, 256, 100])
-def test_knn_is_exact(n):
-    """The two-stage k-NN selection returns k nearest neighbours (same distances as a full top-k)."""
-    from taxpose_cli.model.dgcnn import knn
+@pytest.mark.parametrize("how", ["kdtree", "topk"])
+def test_knn_is_exact(n, how):
+    """The k-d tree and the two-stage top-k selection return k nearest neighbours (same distances as a
+    full top-k)."""
+    from taxpose_cli.model.dgcnn import knn, knn_topk
     P = _cloud(3, n)
     P[0, 5] = P[0, 7]  # a duplicate point: ties
-    d = torch.cdist(P, P)
-    got = knn(P, K)
+    d = torch.cdist(P.double(), P.double())
+    got = (knn if how == "kdtree" else knn_topk)(P, K)
     ref = d.topk(K, dim=-1, largest=False).indices
     assert got.shape == (3, n, K)
     assert torch.equal(d.gather(-1, got).sort(-1).values, d.gather(-1, ref).sort(-1).values)

@@ -141,7 +141,7 @@ def test_generate_refuses_bad_input(tmp_path):
     empty.mkdir()
     base = ["generate", "--object", "mug", "--phase", "place", "-n", "1", "-o", str(tmp_path / "x.h5")]
     for extra, message in ((["--objects", str(empty)], "no objects"), (["--shard", "2/2"], "--shard"),
-                           (["--phase", "hang"], "--phase")):
+                           (["--phase", "hang"], "--phase"), (["--gripper-view", "side"], "--gripper-view")):
         result = runner.invoke(_app(), base + extra)
         assert result.exit_code == 2, (extra, result.output)
         assert message in result.output
@@ -149,13 +149,16 @@ def test_generate_refuses_bad_input(tmp_path):
     assert result.exit_code == 2 and "unknown object" in result.output
 
 
-def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation():
+def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation(monkeypatch):
     """A bowl's grasp side is set by the world (the rim facing the robot), not by the bowl's symmetric
-    cloud: the bowl_grasp defaults must keep it there in every training sample; the mug's yawed anchor
-    (the same sampler, its own defaults) carries it round the rim."""
+    cloud: the bowl_grasp defaults may lean the bowl (and the hand with it) but never spin it, so seen from
+    the bowl set upright again (its lean undone by the least rotation) the hand is always on the robot's side
+    (world −x); the mug's yawed anchor (the same sampler, its own defaults) carries it round the rim."""
+    import torch
+
+    import taxpose_cli.samples as samples
     from taxpose_cli import se3
     from taxpose_cli.config import resolve
-    from taxpose_cli.samples import PairSampler
 
     scene = Scene("slab", W, H)
     try:
@@ -163,14 +166,62 @@ def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation
     finally:
         scene.close()
     tasks = {t.name: t for t in taxpose_ndf.plugin.tasks}
+    drawn = []
+    real = samples.random_transforms
+    monkeypatch.setattr(samples, "random_transforms", lambda *a: drawn.append(real(*a)) or drawn[-1])
 
-    def sides(task: str) -> np.ndarray:
+    def sides(task: str) -> tuple[np.ndarray, np.ndarray]:
         # without the occlusion augmentation, whose cuts move the anchor's centroid
         cfg = resolve(tasks[task].train_defaults, None, ["sample.num_points=128", "sample.occlude_anchor=false"])
-        b = PairSampler([demo], cfg.sample, seed=0).batch(32)
+        drawn.clear()
+        b = samples.PairSampler([demo], cfg.sample, seed=0).batch(32)
+        R_beta = drawn[1][:, :3, :3]  # T_α is drawn first, then T_β
+        n = R_beta[:, :, 2]  # the bowl's axis in each sample
+        z = torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype).expand_as(n)
+        axis = torch.linalg.cross(n, z)
+        angle = torch.atan2(axis.norm(dim=1), (n * z).sum(1))
+        upright = se3.axis_angle_to_matrix(axis / axis.norm(dim=1, keepdim=True).clamp_min(1e-12), angle)
         goal = se3.transform_points(b.T_gt.double(), b.P_a.double()).mean(1) - b.P_b.double().mean(1)
+        goal = (upright @ goal.unsqueeze(-1)).squeeze(-1)
         d = goal[:, :2] / goal[:, :2].norm(dim=1, keepdim=True)  # horizontal direction hand ← bowl centre
-        return np.degrees(np.arccos(np.clip(d.numpy() @ np.array([-1.0, 0.0]), -1, 1)))  # angle from world −x
+        lean = np.degrees(angle.numpy())
+        return np.degrees(np.arccos(np.clip(d.numpy() @ np.array([-1.0, 0.0]), -1, 1))), lean  # from world −x
 
-    assert sides("ndf.bowl_grasp").max() < 10.0
-    assert sides("ndf.mug_grasp").max() > 90.0
+    side, lean = sides("ndf.bowl_grasp")
+    assert side.max() < 10.0
+    assert lean.max() > 45.0  # and the bowls were leaning
+    assert sides("ndf.mug_grasp")[0].max() > 90.0
+
+
+def test_a_grasp_demo_sees_the_gripper_parked_as_the_evaluation_does():
+    """The default grasp demo's gripper cloud is the parked hand's, as the evaluation captures it, moved
+    rigidly with the hand to the grasp; the "grasp" view sees the hand there instead (other sides of it)."""
+    from scipy.spatial import cKDTree
+
+    from taxpose_ndf.checks import sample_start, start_object
+    from taxpose_ndf.demos import grasp_target
+
+    scene = Scene("slab", W, H)
+    try:
+        lib = ObjectLibrary("bottle")
+        parked = _first_demo(scene, lib, "grasp", 0)
+        there, why = make_demo(scene, lib, "grasp", parked.seed, gripper_view="grasp")
+        assert there is not None, why
+        # the demo's scene again, from its seed: the parked hand's capture and the grasp it moves to
+        rng = np.random.default_rng(parked.seed)
+        asset = lib.get(lib.ids("train")[rng.integers(len(lib.ids("train")))])
+        start = sample_start("bottle", "upright", rng)
+        scene.reset()
+        start_object(scene, asset, start)
+        seen, H0 = scene.capture()["gripper"], scene.robot.hand_pose()
+        T_hand = grasp_target(asset, asset.geometry, start.scale, scene.object_pose())
+    finally:
+        scene.close()
+    assert parked.anchor_id == there.anchor_id == asset.id
+    M = np.linalg.inv(T_hand @ np.linalg.inv(H0))  # grasp -> parked
+
+    def gap(demo) -> float:  # median distance of the demo's gripper points, moved back, to the parked capture
+        return float(np.median(cKDTree(seen).query(demo.action_points @ M[:3, :3].T + M[:3, 3])[0]))
+
+    assert gap(parked) < 1e-4  # the very points the cameras saw on the parked hand
+    assert gap(there) > 1e-3  # seen at the grasp pose: other points of the hand

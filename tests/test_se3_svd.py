@@ -41,6 +41,21 @@ def test_yaw_rotates_about_z_only(gen):
     assert torch.allclose(R @ z, z.expand(100, 3), atol=1e-12)
 
 
+def test_tilt_leans_z_by_its_angle_and_never_spins(gen):
+    max_angle = math.radians(75)
+    R = se3.random_tilt(4000, max_angle, gen)
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=R.dtype)
+    assert torch.allclose(R.transpose(1, 2) @ R, torch.eye(3, dtype=R.dtype).expand_as(R), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(4000, dtype=R.dtype), atol=1e-12)
+    lean = torch.arccos((R @ z)[:, 2].clamp(-1, 1))  # how far z tips: the rotation's whole angle
+    angle = torch.deg2rad(se3.rotation_error_deg(R, torch.eye(3, dtype=R.dtype).expand_as(R)))
+    assert torch.allclose(lean, angle, atol=1e-6)  # all of it is tilt: the axis is horizontal
+    assert lean.max() <= max_angle + 1e-9 and lean.max() > 0.97 * max_angle
+    assert abs(lean.mean().item() - max_angle / 2) < 0.03  # uniform in [0, max]
+    tipped = (R @ z)[:, :2]  # every direction of lean, evenly
+    assert tipped.mean(0).norm() < 0.03
+
+
 def test_invert_and_transform_round_trip(gen):
     T = random_T(8, gen)
     P = torch.randn(8, 50, 3, dtype=torch.float64, generator=gen)

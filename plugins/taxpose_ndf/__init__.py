@@ -22,6 +22,9 @@ ANCHORS = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 
 
 SYMMETRIC = ("bowl", "bottle")  # bodies of revolution: a yaw about their axis is invisible in their cloud
+# grasp models that see their anchor leaning any way up to 75° (the arbitrary poses lean up to ~78°) but never
+# spun: the upright demos alone never show a bowl's rim tipped; the bottle's side grasp is untried with it
+TILTED_GRASP = ("bowl",)
 
 
 def _defaults(phase: str, obj: str = "mug") -> dict:
@@ -35,7 +38,9 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
     would carry the grasp to a side the network cannot see and its targets would average over the rim.
     Unyawed, the world frame names the side, as it does in the demos and at test time. Placing one, the
     object's spin about its own axis is as invisible and as irrelevant: its demos stand it at any yaw, so
-    each sample's ground truth is the least rotation that stands it there (``sample.action_symmetry``)."""
+    each sample's ground truth is the least rotation that stands it there (``sample.action_symmetry``).
+    A bowl's grasp model also sees its anchor tilted (``sample.anchor_rotation = "tilt"``), the hand's target
+    tilting with it, so that it has seen rims at the leans of the arbitrary poses."""
     d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
          "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
@@ -43,6 +48,8 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
         d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
         if obj in SYMMETRIC:
             d["sample.anchor_rotation"] = "none"
+        if obj in TILTED_GRASP:
+            d.update({"sample.anchor_rotation": "tilt", "sample.anchor_max_angle_deg": 75.0})
     else:
         d.update({"model.weights": "l1_sigmoid", "sample.occlude_action": True})
         if obj in SYMMETRIC:

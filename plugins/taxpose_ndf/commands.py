@@ -24,6 +24,9 @@ def generate(
     width: int = typer.Option(640, "--width", help="Camera image width."),
     height: int = typer.Option(480, "--height", help="Camera image height."),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming <out>.partial."),
+    gripper_view: str = typer.Option("parked", "--gripper-view",
+                                     help="Grasp demos: see the gripper parked (as the evaluation does) and move "
+                                          "its cloud to the grasp, or see it at the grasp pose (grasp)."),
 ):
     """Make demonstrations of an NDF task in PyBullet, each checked by the evaluation's physics test.
 
@@ -48,6 +51,7 @@ def generate(
 
         summary = generate_dataset(object, phase, n, out, split=split, seed=seed, workers=workers, shard=shard,
                                    objects=objects, width=width, height=height, resume=not restart,
+                                   gripper_view=gripper_view,
                                    progress=progress)
     console.print(f"wrote {summary['path']}: {summary['demos']} demos ({summary['made']} made, "
                   f"{summary['attempts']} tries, {summary['seconds_per_demo']:.1f} s per demo)")

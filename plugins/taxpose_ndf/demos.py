@@ -114,8 +114,18 @@ def grasp_target(asset, geometry: dict, scale: float, T_obj: np.ndarray) -> np.n
     return pose(R, grasp - GRASP_OFFSET * R[:, 2])
 
 
-def make_demo(scene, library, phase: str, seed: int, split: str = "train"):
-    """One demo from ``seed``, or (None, why) if it fails its check. ``scene`` matches the category."""
+GRIPPER_VIEWS = ("parked", "grasp")
+
+
+def make_demo(scene, library, phase: str, seed: int, split: str = "train", gripper_view: str = "parked"):
+    """One demo from ``seed``, or (None, why) if it fails its check. ``scene`` matches the category.
+
+    ``gripper_view`` (grasp demos): where the cameras see the gripper. "parked": both clouds are captured
+    with the hand at its parked pose, as the evaluation sees them before it predicts, and the gripper's cloud
+    is moved rigidly with the hand to the grasp pose; "grasp": captured with the open hand at the grasp pose
+    (the cameras then see other sides of the hand than the evaluation does: a side grasp, as of a bottle, is
+    seen from a view the evaluation never shows, and the object is partly hidden behind the fingers).
+    """
     from taxpose_cli.dataset import Demo
 
     rng = np.random.default_rng(seed)
@@ -141,7 +151,11 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train"):
         ids = (instance, ANCHOR[category])
         scales = (start.scale, 1.0)
     else:
+        if gripper_view not in GRIPPER_VIEWS:
+            raise ValueError(f"gripper view {gripper_view!r}; expected one of {', '.join(GRIPPER_VIEWS)}")
         start_object(scene, asset, start)
+        parked = scene.capture() if gripper_view == "parked" else None
+        H0 = scene.robot.hand_pose()
         T_hand = grasp_target(asset, geometry, start.scale, scene.object_pose())
         state = p.saveState(physicsClientId=scene.cid)
         if scene.robot.teleport(T_hand) > 2e-3:
@@ -149,6 +163,9 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train"):
         if scene.robot.collides(scene.object) or scene.robot.collides(scene.table):
             return None, "open gripper collides at the grasp pose"
         clouds = scene.capture()
+        if parked is not None:  # the parked views, the gripper's moved with the hand from H0 to T_hand
+            M = T_hand @ np.linalg.inv(H0)
+            clouds = {**parked, "gripper": parked["gripper"] @ M[:3, :3].T + M[:3, 3]}
         if len(clouds["object"]) < CLOUD_POINTS or len(clouds["gripper"]) < 64:
             return None, "too few points"
         p.restoreState(state, physicsClientId=scene.cid)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from taxpose_ndf.demos import ANCHOR, MAX_ATTEMPTS, demo_seed, make_demo
+from taxpose_ndf.demos import ANCHOR, GRIPPER_VIEWS, MAX_ATTEMPTS, demo_seed, make_demo
 
 _state: dict = {}  # per process: scene and library
 
@@ -31,12 +31,13 @@ def _init(category: str, objects: str | None, width: int, height: int) -> None:
     _state.update(scene=Scene(ANCHOR[category], width, height), library=ObjectLibrary(category, objects))
 
 
-def _make(job: tuple[int, int, str, str]):
+def _make(job: tuple[int, int, str, str, str]):
     """Demo ``index``: the first attempt whose demo passes its check (demo, attempts, last reason)."""
-    index, seed, phase, split = job
+    index, seed, phase, split, gripper_view = job
     why = ""
     for attempt in range(MAX_ATTEMPTS):
-        demo, why = make_demo(_state["scene"], _state["library"], phase, demo_seed(seed, index, attempt), split)
+        demo, why = make_demo(_state["scene"], _state["library"], phase, demo_seed(seed, index, attempt), split,
+                               gripper_view)
         if demo is not None:
             return index, demo, attempt + 1, why
     return index, None, MAX_ATTEMPTS, why
@@ -44,7 +45,7 @@ def _make(job: tuple[int, int, str, str]):
 
 def generate_dataset(category: str, phase: str, n: int, out: Path, *, split: str = "train", seed: int = 0,
                      workers: int = 1, shard: str = "0/1", objects: Path | None = None, width: int = 640,
-                     height: int = 480, resume: bool = True,
+                     height: int = 480, resume: bool = True, gripper_view: str = "parked",
                      progress: Callable[[int, int, int], None] | None = None) -> dict:
     """Write the demos of one shard to ``out``; returns a summary. ``progress(done, total, attempts)``."""
     import time
@@ -57,6 +58,8 @@ def generate_dataset(category: str, phase: str, n: int, out: Path, *, split: str
         raise TaxposeError("--phase", f"{phase!r}; expected grasp or place")
     if split not in ("train", "test"):
         raise TaxposeError("--split", f"{split!r}; expected train or test")
+    if gripper_view not in GRIPPER_VIEWS:
+        raise TaxposeError("--gripper-view", f"{gripper_view!r}; expected one of {', '.join(GRIPPER_VIEWS)}")
     if n < 1:
         raise TaxposeError("-n", f"{n}; expected at least one demo")
     if workers < 1:
@@ -67,13 +70,15 @@ def generate_dataset(category: str, phase: str, n: int, out: Path, *, split: str
     settings = {"object": category, "phase": phase, "split": split, "n": n, "shard": f"{shard_i}/{shard_n}",
                 "objects": str(objects) if objects else f"procedural v{GENERATOR_VERSION}",
                 "camera": [width, height]}
+    if phase == "grasp":
+        settings["gripper_view"] = gripper_view
     if not indices:
         raise TaxposeError("--shard", f"shard {shard} of {n} demos is empty")
     writer = DatasetWriter(out, task=f"ndf.{category}_{phase}", phase=split, generator=settings, seed=seed,
                            resume=resume)
     done = len(writer)
     todo = indices[done:]
-    jobs = [(i, seed, phase, split) for i in todo]
+    jobs = [(i, seed, phase, split, gripper_view) for i in todo]
     args = (category, None if objects is None else str(objects), width, height)
     attempts, t0 = 0, time.perf_counter()
     if progress:

@@ -82,6 +82,10 @@ class Predictor:
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
         self.net.to(self.device)
+        if self.cfg.model.method == "taxpose":
+            from taxpose_cli.model.taxpose import prepare_for_inference
+
+            prepare_for_inference(self.net, self.precision)
         self.goal_names = list(data.get("goal_names", []))
         self.seed = seed
         self.model_info = {"path": str(path), "task": data.get("task", ""), "step": int(data["step"]),

@@ -34,6 +34,7 @@ from __future__ import annotations
 import warnings
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
@@ -69,6 +70,24 @@ _KNN_BLOCK = 16  # candidate blocks of the k-NN pre-selection
 
 def knn(points: torch.Tensor, k: int) -> torch.Tensor:
     """Indices (B, N, k) of each point's k nearest neighbours in xyz, itself included (unordered).
+
+    On CPUs a k-d tree (scipy's ``cKDTree``, on as many threads as torch uses), about twice as fast as
+    the top-k below; elsewhere :func:`knn_topk`.
+    """
+    if points.device.type != "cpu" or k > points.shape[1]:
+        return knn_topk(points, k)
+    from scipy.spatial import cKDTree
+
+    p = points.detach().to(torch.float64).numpy()
+    out = np.empty((*p.shape[:2], k), dtype=np.int64)
+    workers = torch.get_num_threads()
+    for i in range(len(p)):
+        out[i] = cKDTree(p[i]).query(p[i], k, workers=workers)[1].reshape(-1, k)
+    return torch.from_numpy(out)
+
+
+def knn_topk(points: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`knn` by distances and top-k on any device.
 
     One cloud at a time (an (N, N) block of distances, not (B, N, N)). Exact two-stage selection:
     each row of distances is cut into blocks of ``_KNN_BLOCK``; the k blocks with the smallest

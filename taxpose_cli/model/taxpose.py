@@ -83,8 +83,8 @@ class Prediction(NamedTuple):
     V_b: torch.Tensor  # (B, M, 3) corrected virtual correspondences of B's points
     w_a: torch.Tensor  # (B, N) importance weights α_A, summing to 1
     w_b: torch.Tensor  # (B, M) importance weights α_B
-    attn_ab: torch.Tensor  # (B, N, M) soft-correspondence weights W_AB (rows sum to 1)
-    attn_ba: torch.Tensor  # (B, M, N)
+    attn_ab: torch.Tensor | None  # (B, N, M) soft-correspondence weights W_AB (rows sum to 1); None unless
+    attn_ba: torch.Tensor | None  # (B, M, N)     asked for (need_weights) or taken from the dot product
 
 
 def precision_context(device: torch.device | str, precision: str):
@@ -95,6 +95,22 @@ def precision_context(device: torch.device | str, precision: str):
     if precision == "fp32":
         return contextlib.nullcontext()
     raise ValueError(f"precision {precision!r}; expected fp32 or bf16")
+
+
+def prepare_for_inference(model: nn.Module, precision: str) -> nn.Module:
+    """Store the cross-object attention's Linear weights in bf16 for inference under bf16 autocast.
+
+    Autocast would cast those weights (94 % of the parameters) to bf16 again on every forward pass; stored
+    in bf16 they are used as they are. The results are the same as under plain autocast. Only for a
+    model that will not be trained again; fp32 leaves the model as it is.
+    """
+    if precision == "bf16":
+        for module in model.modules():
+            if isinstance(module, (CrossObjectTransformer, MLPCross)):
+                for lin in module.modules():
+                    if isinstance(lin, nn.Linear):
+                        lin.to(torch.bfloat16)
+    return model
 
 
 def soft_correspondence(weights: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -152,24 +168,44 @@ class TAXPose(nn.Module):
         phi_b = self.anchor.embed(P_b - P_b.mean(dim=1, keepdim=True), code)
         return phi_a, phi_b
 
-    def forward(self, P_a: torch.Tensor, P_b: torch.Tensor, goal: torch.Tensor | None = None) -> Prediction:
-        """P_a (B, N, 3) action points, P_b (B, M, 3) anchor points, goal (B,) indices if GC."""
+    def forward(self, P_a: torch.Tensor, P_b: torch.Tensor, goal: torch.Tensor | None = None,
+                need_weights: bool = False) -> Prediction:
+        """P_a (B, N, 3) action points, P_b (B, M, 3) anchor points, goal (B,) indices if GC.
+
+        With cross-attention correspondences (Eq. 11) the (B, N, M) weights are not formed unless
+        ``need_weights``: each decoder's cross-attention carries the other cloud's centred points as extra
+        value channels and returns Σ_j w_ij (y_j − c) directly (``attention_carrying``), the same
+        soft correspondence (Eq. 5) for less time and memory."""
         phi_a, phi_b = self.embed(P_a, P_b, goal)
-        t_a, attn_ab = self.action.cross(phi_a, phi_b)  # (B, N, C), (B, N, M) | None
-        t_b, attn_ba = self.anchor.cross(phi_b, phi_a)
+        fast = self.cfg.correspondence == "attention" and self.cfg.cross == "transformer" and not need_weights
+        carried = (None, None)
+        if fast:
+            with torch.autocast(device_type=P_a.device.type, enabled=False):
+                P_af, P_bf = (P.to(torch.promote_types(P.dtype, torch.float32)) for P in (P_a, P_b))
+                c_a, c_b = P_af.mean(dim=1, keepdim=True), P_bf.mean(dim=1, keepdim=True)
+            t_a, carried_a = self.action.cross(phi_a, phi_b, carry=P_bf - c_b)  # (B, N, C), (B, N, 3)
+            t_b, carried_b = self.anchor.cross(phi_b, phi_a, carry=P_af - c_a)
+            carried, attn_ab, attn_ba = (c_b + carried_a, c_a + carried_b), None, None
+        else:
+            t_a, attn_ab = self.action.cross(phi_a, phi_b)  # (B, N, C), (B, N, M) | None
+            t_b, attn_ba = self.anchor.cross(phi_b, phi_a)
         psi_a, psi_b = phi_a + t_a, phi_b + t_b
-        if self.cfg.correspondence == "dot" or attn_ab is None:
+        if self.cfg.correspondence == "dot" or (attn_ab is None and not fast):
             attn_ab, attn_ba = dot_product_weights(psi_a, psi_b), dot_product_weights(psi_b, psi_a)
         delta_a = self.action.residual(psi_a) if self.cfg.residuals else None  # (B, N, 3), Eq. 10
         delta_b = self.anchor.residual(psi_b) if self.cfg.residuals else None
         logit_a = self.action.weight(psi_a) if self.action.weight is not None else psi_a[..., 0]  # (B, N)
         logit_b = self.anchor.weight(psi_b) if self.anchor.weight is not None else psi_b[..., 0]
         with torch.autocast(device_type=P_a.device.type, enabled=False):
-            V_a = soft_correspondence(attn_ab, P_b)  # (B, N, 3), equivariant to P_b's translation
-            V_b = soft_correspondence(attn_ba, P_a)  # (B, M, 3)
+            if fast:  # (B, N, 3), (B, M, 3): Eq. 5 with Eq. 11's weights, carried through the attention
+                V_a, V_b = carried
+            else:
+                V_a = soft_correspondence(attn_ab, P_b)  # (B, N, 3), equivariant to P_b's translation
+                V_b = soft_correspondence(attn_ba, P_a)  # (B, M, 3)
             if delta_a is not None:  # residuals are translation-invariant
                 V_a, V_b = V_a + delta_a.to(V_a.dtype), V_b + delta_b.to(V_b.dtype)
             w_a = normalise_weights(logit_a, self.cfg.weights, self.cfg.weight_temperature)
             w_b = normalise_weights(logit_b, self.cfg.weights, self.cfg.weight_temperature)
             T_ab = weighted_svd(P_a, V_a, w_a, P_b, V_b, w_b, self.cfg.translation_only)
-        return Prediction(T_ab, V_a, V_b, w_a, w_b, attn_ab.float(), attn_ba.float())
+        return Prediction(T_ab, V_a, V_b, w_a, w_b, None if attn_ab is None else attn_ab.float(),
+                          None if attn_ba is None else attn_ba.float())

@@ -84,6 +84,32 @@ def attention_with_weights(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor):
     return _AttentionWithWeights.apply(q, k, v)
 
 
+def attention_carrying(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, carry: torch.Tensor):
+    """(y (B, H, N, d), carried (B, N, c) fp32): attention, and the head-averaged weights applied to ``carry``.
+
+    carried = mean_h softmax(q_h k_hᵀ/√d) · carry, for per-key values carry (B, M, c) (the soft
+    correspondences of Eq. 5/11 when carry holds the other cloud's points), without forming the (B, N, M)
+    weights: ``carry`` rides along as extra value channels of the fused kernel. Those channels must
+    match q and k in width, so q and k are zero-padded (which leaves q kᵀ unchanged). Under bf16 the carry
+    is split into a bf16 value and its bf16 remainder (hi + lo): the carried sum keeps ~16 bits.
+    """
+    B, H, M, d = k.shape
+    dt = torch.promote_types(torch.promote_types(q.dtype, k.dtype), v.dtype)
+    carry = carry.to(torch.promote_types(carry.dtype, torch.float32))
+    parts = [carry.to(dt)]
+    if dt.itemsize < 4:
+        parts.append((carry - parts[0].to(carry.dtype)).to(dt))
+    c = carry.shape[-1]
+    extra = c * len(parts)
+    pad = extra + (-(d + extra)) % 8
+    ext = torch.cat([v.to(dt)] + [t.unsqueeze(1).expand(B, H, M, c) for t in parts]
+                    + ([v.new_zeros(B, H, M, pad - extra, dtype=dt)] if pad > extra else []), -1)
+    out = F.scaled_dot_product_attention(F.pad(q.to(dt), (0, pad)), F.pad(k.to(dt), (0, pad)), ext,
+                                         scale=1.0 / math.sqrt(d))
+    carried = sum(out[..., d + i * c:d + (i + 1) * c].to(carry.dtype) for i in range(len(parts)))
+    return out[..., :d], carried.mean(dim=1)
+
+
 class MultiHeadAttention(nn.Module):
     def __init__(self, dims: int, heads: int):
         super().__init__()
@@ -105,13 +131,20 @@ class MultiHeadAttention(nn.Module):
         B, N, _ = y.shape
         return y.view(B, N, len(mods), self.heads, self.d_k).permute(2, 0, 3, 1, 4)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor, need_weights: bool = False):
-        """x (B, N, C) attends to memory (B, M, C) -> (B, N, C) [, weights (B, N, M) head-averaged]."""
-        weights = None
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, need_weights: bool = False,
+                carry: torch.Tensor | None = None):
+        """x (B, N, C) attends to memory (B, M, C) -> (B, N, C), and in the second place the head-averaged
+        weights (B, N, M) if ``need_weights``, else those weights applied to ``carry`` (B, M, c) if given
+        (:func:`attention_carrying`), else None."""
+        extra = None
         if need_weights:
             (q,) = self._proj((self.q,), x, scale=1.0 / math.sqrt(self.d_k))
             k, v = self._proj((self.k, self.v), memory)
-            y, weights = attention_with_weights(q, k, v)  # (B, H, N, d), (B, N, M) fp32 (Eq. 11)
+            y, extra = attention_with_weights(q, k, v)  # (B, H, N, d), (B, N, M) fp32 (Eq. 11)
+        elif carry is not None:
+            (q,) = self._proj((self.q,), x)
+            k, v = self._proj((self.k, self.v), memory)
+            y, extra = attention_carrying(q, k, v, carry)  # (B, H, N, d), (B, N, c) fp32
         else:
             if memory is x:
                 q, k, v = self._proj((self.q, self.k, self.v), x)
@@ -120,7 +153,7 @@ class MultiHeadAttention(nn.Module):
                 k, v = self._proj((self.k, self.v), memory)
             y = F.scaled_dot_product_attention(q, k, v)
         B, H, N, d = y.shape
-        return self.out(y.transpose(1, 2).reshape(B, N, H * d)), weights
+        return self.out(y.transpose(1, 2).reshape(B, N, H * d)), extra
 
 
 def _residual(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -156,16 +189,18 @@ class DecoderBlock(nn.Module):
         self.cross_attn = MultiHeadAttention(dims, heads)
         self.ff = FeedForward(dims, ff_dims)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor):
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, carry: torch.Tensor | None = None):
+        """-> (out, the cross-attention's weights, or with ``carry`` those weights applied to it)."""
         h = self.norm1(x)
         x = _residual(x, self.self_attn(h, h)[0])
-        y, weights = self.cross_attn(self.norm2(x), memory, need_weights=True)
+        y, extra = self.cross_attn(self.norm2(x), memory, need_weights=carry is None, carry=carry)
         x = _residual(x, y)
-        return _residual(x, self.ff(self.norm3(x))), weights
+        return _residual(x, self.ff(self.norm3(x))), extra
 
 
 class CrossObjectTransformer(nn.Module):
-    """g_T for one direction: (φ_A (B, N, C), φ_B (B, M, C)) -> (T(φ_A, φ_B) (B, N, C), w (B, N, M))."""
+    """g_T for one direction: (φ_A (B, N, C), φ_B (B, M, C)) -> (T(φ_A, φ_B) (B, N, C), w (B, N, M)), or,
+    given ``carry`` (B, M, c), (T(φ_A, φ_B), w · carry (B, N, c)) without forming w."""
 
     def __init__(self, dims: int = 512, heads: int = 4, ff_dims: int = 1024):
         super().__init__()
@@ -173,10 +208,10 @@ class CrossObjectTransformer(nn.Module):
         self.decoder = DecoderBlock(dims, heads, ff_dims)
         self.enc_norm, self.dec_norm = nn.LayerNorm(dims), nn.LayerNorm(dims)
 
-    def forward(self, phi_a: torch.Tensor, phi_b: torch.Tensor):
+    def forward(self, phi_a: torch.Tensor, phi_b: torch.Tensor, carry: torch.Tensor | None = None):
         memory = self.enc_norm(self.encoder(phi_b))  # (B, M, C)
-        y, weights = self.decoder(phi_a, memory)  # (B, N, C), (B, N, M)
-        return self.dec_norm(y), weights
+        y, extra = self.decoder(phi_a, memory, carry)  # (B, N, C), (B, N, M) | (B, N, c)
+        return self.dec_norm(y), extra
 
 
 class MLPCross(nn.Module):
@@ -191,5 +226,5 @@ class MLPCross(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dims, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, dims))
 
-    def forward(self, phi_a: torch.Tensor, phi_b: torch.Tensor):
+    def forward(self, phi_a: torch.Tensor, phi_b: torch.Tensor, carry: torch.Tensor | None = None):
         return self.mlp(phi_a), None
