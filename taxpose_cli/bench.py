@@ -2,7 +2,7 @@
 
 Per precision: one training step (forward + ``taxpose_loss`` + backward + fused Adam; median of
 ``--repeats`` after 2 warm-ups) and single-pair inference latency (eval, ``inference_mode``,
-batch 1; median of ≥ 20 runs; the precisions take turns, so load from other processes hits them
+batch 1, the model prepared as ``taxpose predict`` prepares it; median of ≥ 20 runs; the precisions take turns, so load from other processes hits them
 alike), on points sampled on two different random shapes with a random ground-truth cross-pose.
 Accuracy check: with the same weights and inputs, T_ab must be within
 1° and 5 mm of fp32's. A fresh network predicts near-constant correspondences (an ill-posed SVD,
@@ -26,7 +26,7 @@ import time
 import torch
 
 from taxpose_cli.losses import LossConfig, taxpose_loss
-from taxpose_cli.model.taxpose import ModelConfig, TAXPose, precision_context
+from taxpose_cli.model.taxpose import ModelConfig, TAXPose, precision_context, prepare_for_inference
 from taxpose_cli.se3 import make_transform, random_rotation, transform_points, translation_error
 
 MAX_DEG, MAX_M = 1.0, 0.005
@@ -121,9 +121,15 @@ def fit_for_check(model: TAXPose, P_a, P_b, T_gt, steps: int) -> None:
     model.eval()
 
 
+def inference_model(model: TAXPose, precision: str) -> TAXPose:
+    """A copy of ``model`` as ``taxpose predict`` runs it (eval mode, prepared for ``precision``)."""
+    return prepare_for_inference(copy.deepcopy(model).eval(), precision)
+
+
 def accuracy(model: TAXPose, precision: str, P_a, P_b) -> tuple[float, float]:
     """Worst rotation (deg) and translation (m) gap between this precision's T_ab and fp32's."""
-    ref, got = predict(model.eval(), "fp32", P_a, P_b), predict(model, precision, P_a, P_b)
+    ref = predict(model.eval(), "fp32", P_a, P_b)
+    got = predict(inference_model(model, precision), precision, P_a, P_b)
     return (rotation_gap_deg(got[:, :3, :3], ref[:, :3, :3]).max().item(),
             translation_error(got[:, :3, 3], ref[:, :3, 3]).max().item())
 
@@ -173,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         models[prec] = TAXPose(ModelConfig())
         models[prec].load_state_dict(init)
     train = interleaved_times({p: train_step(models[p], p, P_a, P_b, T_gt) for p in precs}, 2, args.repeats)
-    infer = interleaved_times({p: (lambda m=models[p], p=p: predict(m.eval(), p, P_a[:1], P_b[:1]))
+    ready = {p: inference_model(models[p], p) for p in precs}
+    infer = interleaved_times({p: (lambda m=ready[p], p=p: predict(m, p, P_a[:1], P_b[:1]))
                                for p in precs}, 3, max(20, args.repeats))
     rows = [(p, train[p], [t * 1e3 for t in infer[p]], deg, m, math.isfinite(deg) and deg <= MAX_DEG and m <= MAX_M)
             for p, (deg, m) in zip(precs, rows)]
