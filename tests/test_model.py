@@ -246,3 +246,37 @@ def test_farthest_point_sampling_spreads_points_and_keeps_small_clouds():
     rand = dense[rng.choice(4000, 100, replace=False)]
     cover = lambda s: np.sqrt(((dense[:, None] - s[None]) ** 2).sum(-1)).min(1).max()  # noqa: E731
     assert cover(fps) < 0.8 * cover(rand)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_inference_with_concurrent_branches_equals_one_thread(precision):
+    """prepare_for_inference runs the two objects' branches at once, one thread each: the very numbers
+    of the same model run on one thread (the worker thread re-enters autocast and inference mode)."""
+    import copy
+
+    from taxpose_cli.model.taxpose import precision_context, prepare_for_inference
+
+    torch.manual_seed(0)
+    model = TAXPose(ModelConfig(**SMALL))
+    model.train()
+    P_a, P_b = clouds(7, n=64, m=80)
+    model(P_a, P_b)  # BatchNorm statistics
+    model.eval()
+    ready = prepare_for_inference(copy.deepcopy(model), precision)
+    assert ready.concurrent_branches and not model.concurrent_branches
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        with torch.inference_mode(), precision_context("cpu", precision):
+            ref = ready(P_a, P_b)  # one thread: sequential
+        torch.set_num_threads(2)
+        for mode in (torch.inference_mode, torch.no_grad):
+            with mode(), precision_context("cpu", precision):
+                got = ready(P_a, P_b)
+            for a, b in zip(got[:5], ref[:5]):
+                assert torch.equal(a, b)
+        with torch.inference_mode(), precision_context("cpu", precision):
+            plain = model(P_a, P_b)  # not prepared: autocast casts the weights, the same values
+        assert torch.allclose(plain.T_ab, got.T_ab, atol=0.05 if precision == "bf16" else 1e-4)
+    finally:
+        torch.set_num_threads(threads)
