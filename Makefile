@@ -16,7 +16,7 @@ help:
 	@echo "                                     trials with the shipped models, a table and pictures"
 	@echo "make test                            run the test suite (~1.5 min on 2 cores)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
-	@echo "                                     (mug ~70 min each, bowl/bottle ~30), 100-trial evals (~5 h on 2 cores)"
+	@echo "                                     (mug ~70 min each, bowl/bottle 30-70), 100-trial evals (~5 h on 2 cores)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
 	@echo "                                     errors (~2 h on 2 cores)"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16)"
@@ -67,8 +67,10 @@ NDF_SET ?= --set sample.num_points=512 --set train.checkpoint_every=100 \
 NDF_STEPS_mug ?= 3000
 NDF_STEPS_bowl ?= 1200
 NDF_STEPS_bottle ?= 1200
-# bowl grasp at 1200 steps: Overall 0.89 upright; resumed to 2000: 0.95 (constant LR, so the same as one run)
+# the bowl grasp model sees tilted bowls (harder than upright ones alone) and the bottle place model was resumed
+# from 1200 steps (constant LR: the same as one run of 2000)
 NDF_STEPS_bowl_grasp ?= 2000
+NDF_STEPS_bottle_place ?= 2000
 # the measured bowl place model was trained before the symmetric ground truth (sample.action_symmetry,
 # now the default of bowl and bottle place) and worked without it; pinned so that this remakes what was measured
 NDF_PIN_bowl_place ?= --set sample.action_symmetry=none

@@ -26,6 +26,7 @@ import time
 import torch
 
 from taxpose_cli.losses import LossConfig, taxpose_loss
+from taxpose_cli.memory import keep_freed_memory
 from taxpose_cli.model.taxpose import ModelConfig, TAXPose, precision_context, prepare_for_inference
 from taxpose_cli.se3 import make_transform, random_rotation, transform_points, translation_error
 
@@ -156,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.points, args.batch, args.repeats = 256, 2, 2
+    keep_freed_memory()  # as the taxpose command does
     torch.set_num_threads(args.threads)
     print(f"machine: {cpu_model()} ({os.cpu_count()} CPUs); torch {torch.__version__}; "
           f"threads {torch.get_num_threads()}; points {args.points}, batch {args.batch}, repeats {args.repeats}")

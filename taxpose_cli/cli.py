@@ -81,7 +81,10 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 def main() -> None:
     """Entry point of the `taxpose` console script."""
+    from taxpose_cli.memory import keep_freed_memory
+
     warnings.showwarning = _show_warning
+    keep_freed_memory()
     app()
 
 
