@@ -91,7 +91,9 @@ def attention_carrying(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, carry:
     correspondences of Eq. 5/11 when carry holds the other cloud's points), without forming the (B, N, M)
     weights: ``carry`` rides along as extra value channels of the fused kernel. Those channels must
     match q and k in width, so q and k are zero-padded (which leaves q kᵀ unchanged). Under bf16 the carry
-    is split into a bf16 value and its bf16 remainder (hi + lo): the carried sum keeps ~16 bits.
+    goes in as a bf16 value and its bf16 remainder (hi + lo), so its own rounding drops out; the kernel's
+    outputs are bf16, so each carried sum is still rounded once to bf16 (about 0.4 % of the cloud's extent):
+    no farther from fp32 than the explicit bf16 weights are (tests/test_model.py).
     """
     B, H, M, d = k.shape
     dt = torch.promote_types(torch.promote_types(q.dtype, k.dtype), v.dtype)
