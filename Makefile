@@ -14,7 +14,7 @@ help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0) and test tools"
 	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
 	@echo "                                     trials with the shipped models, a table and pictures"
-	@echo "make test                            run the test suite (~1.5 min on 2 cores)"
+	@echo "make test                            run the test suite (~2 min on 2 cores)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
 	@echo "                                     (mug ~70 min each, bowl/bottle 30-70), 100-trial evals (~5 h on 2 cores)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
