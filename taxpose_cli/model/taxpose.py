@@ -101,8 +101,8 @@ _BRANCH_POOL: list = []  # one worker thread, made on first use
 
 
 def run_concurrently(f_a, f_b):
-    """(f_a(), f_b()) with f_b on a second thread, each on one intra-op thread (inference only: autograd,
-    inference and autocast modes are per thread, so the worker re-enters the caller's).
+    """(f_a(), f_b()) with f_b on a second thread, each on one intra-op thread (CPU inference only: autograd,
+    inference and CPU autocast modes are per thread, so the worker re-enters the caller's).
 
     Two independent branches on one core each beat both on two cores op by op: a pair's ops are too
     small for two threads to share well (1 thread: 98 ms a prediction, 2 threads: 67 ms; measured)."""
@@ -197,10 +197,11 @@ class TAXPose(nn.Module):
 
     concurrent_branches = False  # set by prepare_for_inference: run the two objects' branches at once
 
-    def _pair(self, f_a, f_b):
+    def _pair(self, f_a, f_b, device: torch.device):
         """(f_a(), f_b()): the action's and the anchor's computation, one after the other or, for inference
         on a CPU with ≥ 2 threads when ``concurrent_branches`` is set, at once on two threads."""
-        if self.concurrent_branches and not torch.is_grad_enabled() and torch.get_num_threads() >= 2:
+        if (self.concurrent_branches and device.type == "cpu" and not torch.is_grad_enabled()
+                and torch.get_num_threads() >= 2):
             return run_concurrently(f_a, f_b)
         return f_a(), f_b()
 
@@ -208,7 +209,7 @@ class TAXPose(nn.Module):
         """Translation-invariant embeddings φ_A (B, N, C), φ_B (B, M, C) of the centred clouds."""
         code = self._goal_code(goal, P_a.shape[0], P_a.device)
         return self._pair(lambda: self.action.embed(P_a - P_a.mean(dim=1, keepdim=True), code),
-                          lambda: self.anchor.embed(P_b - P_b.mean(dim=1, keepdim=True), code))
+                          lambda: self.anchor.embed(P_b - P_b.mean(dim=1, keepdim=True), code), P_a.device)
 
     def forward(self, P_a: torch.Tensor, P_b: torch.Tensor, goal: torch.Tensor | None = None,
                 need_weights: bool = False) -> Prediction:
@@ -227,7 +228,7 @@ class TAXPose(nn.Module):
                 c_a, c_b = P_af.mean(dim=1, keepdim=True), P_bf.mean(dim=1, keepdim=True)
             (t_a, carried_a), (t_b, carried_b) = self._pair(  # (B, N, C), (B, N, 3); (B, M, C), (B, M, 3)
                 lambda: self.action.cross(phi_a, phi_b, carry=P_bf - c_b),
-                lambda: self.anchor.cross(phi_b, phi_a, carry=P_af - c_a))
+                lambda: self.anchor.cross(phi_b, phi_a, carry=P_af - c_a), P_a.device)
             carried, attn_ab, attn_ba = (c_b + carried_a, c_a + carried_b), None, None
         else:
             t_a, attn_ab = self.action.cross(phi_a, phi_b)  # (B, N, C), (B, N, M) | None
@@ -241,7 +242,7 @@ class TAXPose(nn.Module):
                     branch.weight(psi) if branch.weight is not None else psi[..., 0])
 
         (delta_a, logit_a), (delta_b, logit_b) = self._pair(lambda: heads(self.action, psi_a),
-                                                            lambda: heads(self.anchor, psi_b))
+                                                            lambda: heads(self.anchor, psi_b), P_a.device)
         with torch.autocast(device_type=P_a.device.type, enabled=False):
             if fast:  # (B, N, 3), (B, M, 3): Eq. 5 with Eq. 11's weights, carried through the attention
                 V_a, V_b = carried
