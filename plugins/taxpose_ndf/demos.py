@@ -162,8 +162,9 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train", gripp
             return None, "grasp pose out of reach"
         if scene.robot.collides(scene.object) or scene.robot.collides(scene.table):
             return None, "open gripper collides at the grasp pose"
-        clouds = scene.capture()
-        if parked is not None:  # the parked views, the gripper's moved with the hand from H0 to T_hand
+        if parked is None:
+            clouds = scene.capture()
+        else:  # the parked views, the gripper's moved with the hand from H0 to T_hand
             M = T_hand @ np.linalg.inv(H0)
             clouds = {**parked, "gripper": parked["gripper"] @ M[:3, :3].T + M[:3, 3]}
         if len(clouds["object"]) < CLOUD_POINTS or len(clouds["gripper"]) < 64:
