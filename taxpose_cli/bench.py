@@ -2,8 +2,8 @@
 
 Per precision: one training step (forward + ``taxpose_loss`` + backward + fused Adam; median of
 ``--repeats`` after 2 warm-ups) and single-pair inference latency (eval, ``inference_mode``,
-batch 1, the model prepared as ``taxpose predict`` prepares it; median of ≥ 20 runs; the precisions take turns, so load from other processes hits them
-alike), on points sampled on two different random shapes with a random ground-truth cross-pose.
+batch 1, the model prepared as ``taxpose predict`` prepares it; median of ≥ 20 runs; the precisions
+take turns, so load from other processes hits them alike), on points sampled on two different random shapes with a random ground-truth cross-pose.
 Accuracy check: with the same weights and inputs, T_ab must be within
 1° and 5 mm of fp32's. A fresh network predicts near-constant correspondences (an ill-posed SVD,
 noise), so the check first fits it a few steps on the check pairs and recalibrates BatchNorm

@@ -46,10 +46,10 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
     if phase == "grasp":
         d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
-        if obj in SYMMETRIC:
-            d["sample.anchor_rotation"] = "none"
         if obj in TILTED_GRASP:
             d.update({"sample.anchor_rotation": "tilt", "sample.anchor_max_angle_deg": 75.0})
+        elif obj in SYMMETRIC:
+            d["sample.anchor_rotation"] = "none"
     else:
         d.update({"model.weights": "l1_sigmoid", "sample.occlude_action": True})
         if obj in SYMMETRIC:
