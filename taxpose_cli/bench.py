@@ -8,6 +8,11 @@ Accuracy check: with the same weights and inputs, T_ab must be within
 1° and 5 mm of fp32's. A fresh network predicts near-constant correspondences (an ill-posed SVD,
 noise), so the check first fits it a few steps on the check pairs and recalibrates BatchNorm
 statistics; its error to the ground truth is printed to show the predictions are well-posed.
+Kernel floor (``--floor``, on by default): every dense matrix product and fused attention that one
+bf16 training step and one prediction run (read off ``torch.profiler``, sparse products left out),
+each replayed alone on random contiguous bf16 inputs of its shapes, on warm caches, and summed: what the
+step would take if all its other work (normalisation, activations, casts, the k-NN graph, the SVD)
+were free. It is a lower bound for this network on this machine with these kernels.
 The last line, ``bench: train_step_s=… infer_ms=… peak_rss_mb=…``, is for the fastest precision
 (by training step) that passes; peak RSS is the process's ``ru_maxrss``.
 """
@@ -15,6 +20,7 @@ The last line, ``bench: train_step_s=… infer_ms=… peak_rss_mb=…``, is for 
 from __future__ import annotations
 
 import argparse
+import collections
 import copy
 import math
 import os
@@ -135,6 +141,69 @@ def accuracy(model: TAXPose, precision: str, P_a, P_b) -> tuple[float, float]:
             translation_error(got[:, :3, 3], ref[:, :3, 3]).max().item())
 
 
+_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::_scaled_dot_product_flash_attention_for_cpu",
+            "aten::_scaled_dot_product_flash_attention_for_cpu_backward")
+_SPARSE_MARKS = ("aten::_nnz", "aten::crow_indices", "aten::col_indices")
+
+
+def _dense_kernel_calls(fn) -> collections.Counter:
+    """(op name, input shapes) -> calls, for the outermost dense matmul and flash-attention ops one ``fn()`` runs
+    on this thread (an op inside another counted op, e.g. ``mm`` calling ``addmm``, is the same work)."""
+    from torch.profiler import profile
+
+    with profile(record_shapes=True) as prof:
+        fn()
+
+    def below(e):
+        for c in e.cpu_children:
+            yield c
+            yield from below(c)
+
+    calls = collections.Counter()
+    for e in prof.events():
+        if e.name not in _KERNELS or any(d.name in _SPARSE_MARKS for d in below(e)):
+            continue
+        parent, nested = e.cpu_parent, False
+        while parent is not None and not nested:
+            nested, parent = parent.name in _KERNELS, parent.cpu_parent
+        if not nested:
+            calls[(e.name, tuple(tuple(s) for s in e.input_shapes))] += 1
+    return calls
+
+
+def _replay(name: str, shapes) -> callable:
+    """A closure running op ``name`` once on random contiguous bf16 tensors of ``shapes``."""
+    flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    ts = [torch.randn(*s, dtype=torch.bfloat16) if s else None for s in shapes]
+    if name == "aten::mm":
+        return lambda: torch.mm(ts[0], ts[1])
+    if name == "aten::addmm":
+        return lambda: torch.addmm(ts[0], ts[1], ts[2])
+    if name == "aten::bmm":
+        return lambda: torch.bmm(ts[0], ts[1])
+    if name.endswith("_cpu"):
+        return lambda: flash(ts[0], ts[1], ts[2])
+    g, q, k, v, out = ts[:5]
+    lse = flash(q, k, v)[1]
+    return lambda: torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward(g, q, k, v, out, lse, 0.0, False)
+
+
+def kernel_floor(fn, repeats: int = 3) -> tuple[float, collections.Counter]:
+    """(seconds, calls): the dense matmuls and fused attentions of one ``fn()``, each replayed alone (best of
+    ``repeats`` after a warm-up) times its number of calls, summed. A lower bound on ``fn``'s time."""
+    calls, total = _dense_kernel_calls(fn), 0.0
+    for (name, shapes), n in calls.items():
+        run = _replay(name, shapes)
+        run()
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - t0)
+        total += n * best
+    return total, calls
+
+
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -154,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precisions", default="fp32,bf16")
     ap.add_argument("--fit-steps", type=int, default=12, help="training steps before the accuracy check")
     ap.add_argument("--quick", action="store_true", help="256 points, batch 2, 2 repeats, 20 runs")
+    ap.add_argument("--floor", action=argparse.BooleanOptionalAction, default=True,
+                    help="also report the kernel floor: the matmuls and attentions alone (see the module doc)")
     args = ap.parse_args(argv)
     if args.quick:
         args.points, args.batch, args.repeats = 256, 2, 2
@@ -201,6 +272,13 @@ def main(argv: list[str] | None = None) -> int:
         for line in (headers, *cells):
             print(" | ".join(f"{c:>16}" for c in line))
     print(f"peak RSS {peak_rss_mb():.0f} MB; medians of the interleaved runs (min in brackets)")
+    if args.floor and "bf16" in models:
+        serial = inference_model(models["bf16"], "bf16")
+        serial.concurrent_branches = False  # the profiler sees this thread's ops only
+        step_s, _ = kernel_floor(train_step(models["bf16"], "bf16", P_a, P_b, T_gt))
+        pred_s, _ = kernel_floor(lambda: predict(serial, "bf16", P_a[:1], P_b[:1]))
+        print(f"kernel floor (bf16, {torch.get_num_threads()} threads): train step {step_s:.3f} s, prediction "
+              f"{pred_s * 1e3:.1f} ms: its matmuls and fused attentions alone, each replayed in isolation")
     passing = sorted((r for r in rows if r[5]), key=lambda r: med(r[1]))
     if not passing:
         print("bench: no precision passed the accuracy check")
