@@ -20,7 +20,7 @@ from taxpose_cli.losses import LossConfig
 from taxpose_cli.model.goal_flow import GoalFlowConfig
 from taxpose_cli.model.taxpose import ModelConfig
 
-ROTATION_MODES = ("so3", "yaw", "tilt", "none")
+ROTATION_MODES = ("so3", "yaw", "tilt", "yaw_tilt", "none")
 
 
 @dataclass
@@ -33,7 +33,8 @@ class SampleConfig:
     sampling: str = "fps"  # "fps" (farthest-point) or "random"
     fps_variants: int = 8  # FPS results cached per un-occluded cloud (random starts), reused
     # T_α rotation: "so3" (uniform up to the max angle), "yaw" (about z), "tilt" (about a random horizontal
-    # axis, angle uniform up to the max: a body of revolution seen at any lean, never spun), "none"
+    # axis, angle uniform up to the max: a body of revolution seen at any lean, never spun), "yaw_tilt" (any
+    # yaw, then such a tilt: an object of any heading at any lean up to the max), "none"
     action_rotation: str = "so3"
     action_max_angle_deg: float = 180.0
     action_max_translation: float = 0.5  # metres, random direction

@@ -28,7 +28,7 @@ class Batch(NamedTuple):
 
 def random_transforms(n: int, mode: str, max_angle_deg: float, max_translation: float,
                       gen: torch.Generator) -> torch.Tensor:
-    """(n, 4, 4) random rigid transforms: rotation "so3" | "yaw" | "tilt" | "none", then a translation."""
+    """(n, 4, 4) random rigid transforms: rotation "so3" | "yaw" | "tilt" | "yaw_tilt" | "none", then a translation."""
     angle = math.radians(max_angle_deg)
     if mode == "so3":
         R = se3.random_rotation(n, angle, gen)
@@ -36,6 +36,8 @@ def random_transforms(n: int, mode: str, max_angle_deg: float, max_translation: 
         R = se3.random_yaw(n, angle, gen)
     elif mode == "tilt":
         R = se3.random_tilt(n, angle, gen)
+    elif mode == "yaw_tilt":  # any heading (a full yaw), then a lean up to the max angle
+        R = se3.random_tilt(n, angle, gen) @ se3.random_yaw(n, math.pi, gen)
     else:
         R = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
     return se3.make_transform(R, se3.random_translation(n, max_translation, gen))

@@ -56,6 +56,20 @@ def test_tilt_leans_z_by_its_angle_and_never_spins(gen):
     assert tipped.mean(0).norm() < 0.03
 
 
+def test_yaw_tilt_gives_any_heading_at_a_lean_up_to_the_max(gen):
+    from taxpose_cli.samples import random_transforms
+
+    T = random_transforms(4000, "yaw_tilt", 75.0, 0.0, gen)
+    R = T[:, :3, :3]
+    assert torch.allclose(T[:, :3, 3], torch.zeros(4000, 3, dtype=T.dtype))
+    assert torch.allclose(torch.linalg.det(R), torch.ones(4000, dtype=R.dtype), atol=1e-12)
+    lean = torch.rad2deg(torch.arccos(R[:, 2, 2].clamp(-1, 1)))  # how far the object's z tips from vertical
+    assert lean.max() <= 75.0 + 1e-9 and abs(lean.mean().item() - 37.5) < 1.5  # the tilt: uniform in [0, 75°]
+    heading = torch.atan2(R[:, 1, 0], R[:, 0, 0])  # where the object's x points, seen from above
+    assert torch.stack([heading.cos(), heading.sin()]).mean(1).norm() < 0.05  # every heading (a tilt alone: ~1)
+    assert torch.histc(heading, 4, -math.pi, math.pi).min() > 900  # each quarter of the circle, about evenly
+
+
 def test_invert_and_transform_round_trip(gen):
     T = random_T(8, gen)
     P = torch.randn(8, 50, 3, dtype=torch.float64, generator=gen)
