@@ -12,7 +12,9 @@ Kernel floor (``--floor``, on by default): every dense matrix product and fused 
 bf16 training step and one prediction run (read off ``torch.profiler``, sparse products left out),
 each replayed alone on random contiguous bf16 inputs of its shapes, on warm caches, and summed: what the
 step would take if all its other work (normalisation, activations, casts, the k-NN graph, the SVD)
-were free. It is a lower bound for this network on this machine with these kernels.
+were free, run either one kernel after another on all threads or one thread per kernel with as many at
+once as there are threads (the better of the two). It is a lower bound for this network on this
+machine with these kernels.
 The last line, ``bench: train_step_s=… infer_ms=… peak_rss_mb=…``, is for the fastest precision
 (by training step) that passes; peak RSS is the process's ``ru_maxrss``.
 """
@@ -28,6 +30,7 @@ import platform
 import resource
 import statistics
 import time
+from typing import NamedTuple
 
 import torch
 
@@ -188,20 +191,42 @@ def _replay(name: str, shapes) -> callable:
     return lambda: torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward(g, q, k, v, out, lse, 0.0, False)
 
 
-def kernel_floor(fn, repeats: int = 3) -> tuple[float, collections.Counter]:
-    """(seconds, calls): the dense matmuls and fused attentions of one ``fn()``, each replayed alone (best of
-    ``repeats`` after a warm-up) times its number of calls, summed. A lower bound on ``fn``'s time."""
-    calls, total = _dense_kernel_calls(fn), 0.0
-    for (name, shapes), n in calls.items():
-        run = _replay(name, shapes)
-        run()
-        best = math.inf
-        for _ in range(repeats):
-            t0 = time.perf_counter()
+def _replayed_seconds(calls: collections.Counter, threads: int, repeats: int) -> float:
+    """Σ calls × (best of ``repeats`` runs after a warm-up) of each kernel replayed alone on ``threads`` threads."""
+    before, total = torch.get_num_threads(), 0.0
+    torch.set_num_threads(threads)
+    try:
+        for (name, shapes), n in calls.items():
+            run = _replay(name, shapes)
             run()
-            best = min(best, time.perf_counter() - t0)
-        total += n * best
-    return total, calls
+            best = math.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                run()
+                best = min(best, time.perf_counter() - t0)
+            total += n * best
+    finally:
+        torch.set_num_threads(before)
+    return total
+
+
+class KernelFloor(NamedTuple):
+    seconds: float  # the floor: the better of the two ways of running the kernels below
+    each_on_all_threads: float  # one kernel after another, each on all the threads
+    streams_of_one_thread: float  # on one thread each, as many at once as there are threads (sum / threads)
+    calls: collections.Counter  # (op, input shapes) -> calls
+
+
+def kernel_floor(fn, repeats: int = 3) -> KernelFloor:
+    """The dense matmuls and fused attentions of one ``fn()``, each replayed alone, summed: a lower bound on
+    ``fn``'s time on this machine with these kernels, whether they run one after another on all of torch's
+    threads or on one thread each, several at once (as :func:`~taxpose_cli.model.taxpose.run_concurrently`
+    does; two streams at once run no faster than each alone, so the sum of one-thread times over the thread
+    count bounds them)."""
+    calls, threads = _dense_kernel_calls(fn), torch.get_num_threads()
+    serial = _replayed_seconds(calls, threads, repeats)
+    streams = _replayed_seconds(calls, 1, repeats) / threads
+    return KernelFloor(min(serial, streams), serial, streams, calls)
 
 
 def cpu_model() -> str:
@@ -275,10 +300,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.floor and "bf16" in models:
         serial = inference_model(models["bf16"], "bf16")
         serial.concurrent_branches = False  # the profiler sees this thread's ops only
-        step_s, _ = kernel_floor(train_step(models["bf16"], "bf16", P_a, P_b, T_gt))
-        pred_s, _ = kernel_floor(lambda: predict(serial, "bf16", P_a[:1], P_b[:1]))
-        print(f"kernel floor (bf16, {torch.get_num_threads()} threads): train step {step_s:.3f} s, prediction "
-              f"{pred_s * 1e3:.1f} ms: its matmuls and fused attentions alone, each replayed in isolation")
+        step = kernel_floor(train_step(models["bf16"], "bf16", P_a, P_b, T_gt))
+        pred = kernel_floor(lambda: predict(serial, "bf16", P_a[:1], P_b[:1]))
+        n = torch.get_num_threads()
+        print(f"kernel floor (bf16): train step {step.seconds:.3f} s, prediction {pred.seconds * 1e3:.1f} ms: their "
+              f"matmuls and fused attentions alone, each replayed in isolation (each on {n} threads: "
+              f"{step.each_on_all_threads:.3f} s, {pred.each_on_all_threads * 1e3:.1f} ms; on 1 thread, {n} at once: "
+              f"{step.streams_of_one_thread:.3f} s, {pred.streams_of_one_thread * 1e3:.1f} ms)")
     passing = sorted((r for r in rows if r[5]), key=lambda r: med(r[1]))
     if not passing:
         print("bench: no precision passed the accuracy check")

@@ -33,9 +33,9 @@ def test_kernel_floor_counts_the_dense_products_once_and_leaves_sparse_ones_out(
         torch.matmul(a, b)  # matmul -> mm: one call
         torch.nn.functional.linear(a, b.t())  # linear -> mm (no bias): another
         adj @ torch.randn(64, 8)  # sparse: not a dense kernel
-    seconds, calls = bench.kernel_floor(fn)
-    assert calls == {("aten::mm", ((64, 32), (32, 16))): 2}
-    assert seconds > 0
+    floor = bench.kernel_floor(fn)
+    assert floor.calls == {("aten::mm", ((64, 32), (32, 16))): 2}
+    assert floor.seconds == min(floor.each_on_all_threads, floor.streams_of_one_thread) > 0
 
 
 def test_kernel_floor_of_a_training_step_sees_the_six_attentions_forward_and_backward():
@@ -46,7 +46,7 @@ def test_kernel_floor_of_a_training_step_sees_the_six_attentions_forward_and_bac
     torch.manual_seed(0)
     model = TAXPose(ModelConfig(emb_dims=32, ff_dims=64, k=8))
     P_a, P_b, T = bench.make_pairs(2, 40)  # 80 points in all: no layer is 80 wide
-    _, calls = bench.kernel_floor(bench.train_step(model, "bf16", P_a, P_b, T), repeats=1)
+    calls = bench.kernel_floor(bench.train_step(model, "bf16", P_a, P_b, T), repeats=1).calls
     count = lambda op: sum(n for (name, _), n in calls.items() if name == op)  # noqa: E731
     # two directions × (encoder self, decoder self, cross) attention
     assert count("aten::_scaled_dot_product_flash_attention_for_cpu") == 6
