@@ -87,15 +87,10 @@ phase = $(word 2,$(subst _, ,$(1)))
 ANCHOR_mug = rack
 ANCHOR_bowl = slab
 ANCHOR_bottle = slab
-# the shipped mug grasp model was trained on demos that see the gripper at the grasp pose (before grasp demos
-# saw it parked, as the evaluation does); pinned so that this remakes the shipped model's data
-NDF_GEN_PIN_mug_grasp ?= --gripper-view grasp
 data/ndf/%_val.h5:
-	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) --split test -n 8 --seed 1 -o $@ \
-	$(NDF_GEN_PIN_$*)
+	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) --split test -n 8 --seed 1 -o $@
 data/ndf/%.h5:
-	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) -n 10 --seed 0 -o $@ \
-	$(NDF_GEN_PIN_$*)
+	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) -n 10 --seed 0 -o $@
 data/emb/mug.pt:
 	taxpose pretrain --category mug -o $@ $(PRE_SET) --set train.steps=1500
 data/emb/%.pt:

@@ -42,12 +42,10 @@ def test_reproduce_ndf_trains_and_evaluates_every_object_from_its_embeddings():
     for phase in ("place", "grasp"):  # Table 7: the scratch runs take no embedding
         assert "--pretrained" not in _one(lines, "taxpose train", f"-o runs/mug_{phase}_scratch ")
     assert len([x for x in lines if x.startswith("taxpose export")]) == 2  # only the mug models ship
-    # grasp demos see the gripper parked, except the shipped mug model's, which saw it at the grasp pose
+    # every demo set is made with the generator's defaults (grasp demos see the gripper parked)
     for obj in ("mug", "bowl", "bottle"):
-        for out in (f"-o data/ndf/{obj}_grasp.h5", f"-o data/ndf/{obj}_grasp_val.h5"):
-            gen = _one(lines, "taxpose data generate ndf", out)
-            assert ("--gripper-view grasp" in gen) == (obj == "mug"), gen
-        assert "--gripper-view" not in _one(lines, "taxpose data generate ndf", f"-o data/ndf/{obj}_place.h5")
+        for stem in (f"{obj}_grasp", f"{obj}_grasp_val", f"{obj}_place", f"{obj}_place_val"):
+            assert "--gripper-view" not in _one(lines, "taxpose data generate ndf", f"-o data/ndf/{stem}.h5")
 
 
 def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_together():

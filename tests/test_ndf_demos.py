@@ -153,7 +153,7 @@ def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation
     """A bowl's grasp side is set by the world (the rim facing the robot), not by the bowl's symmetric
     cloud: the bowl_grasp defaults may lean the bowl (and the hand with it) but never spin it, so seen from
     the bowl set upright again (its lean undone by the least rotation) the hand is always on the robot's side
-    (world −x); the mug's yawed anchor (the same sampler, its own defaults) carries it round the rim."""
+    (world −x); the mug's yawed and tilted anchor (the same sampler, its own defaults) carries it round the rim."""
     import torch
 
     import taxpose_cli.samples as samples
@@ -190,7 +190,8 @@ def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation
     side, lean = sides("ndf.bowl_grasp")
     assert side.max() < 10.0
     assert lean.max() > 45.0  # and the bowls were leaning
-    assert sides("ndf.mug_grasp")[0].max() > 90.0
+    mug_side, mug_lean = sides("ndf.mug_grasp")
+    assert mug_side.max() > 90.0 and mug_lean.max() > 45.0  # carried round the rim, and leaning too
 
 
 def test_a_grasp_demo_sees_the_gripper_parked_as_the_evaluation_does():

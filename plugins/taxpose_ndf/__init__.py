@@ -22,9 +22,10 @@ ANCHORS = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 
 
 SYMMETRIC = ("bowl", "bottle")  # bodies of revolution: a yaw about their axis is invisible in their cloud
-# grasp models that see their anchor leaning any way up to 75° (the arbitrary poses lean up to ~78°) but never
-# spun: the upright demos alone never show a bowl's rim tipped; the bottle's side grasp is untried with it
-TILTED_GRASP = ("bowl",)
+# grasp models that see their anchor leaning any way up to 75° (the arbitrary poses lean up to ~78°): the upright
+# demos alone never show a rim tipped. A bowl is never spun ("tilt"); a mug is spun to any heading first, as
+# its yawed anchor always was ("yaw_tilt"). The bottle's side grasp is untried with it.
+TILTED_GRASP = {"bowl": "tilt", "mug": "yaw_tilt"}
 
 
 def _defaults(phase: str, obj: str = "mug") -> dict:
@@ -39,15 +40,16 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
     Unyawed, the world frame names the side, as it does in the demos and at test time. Placing one, the
     object's spin about its own axis is as invisible and as irrelevant: its demos stand it at any yaw, so
     each sample's ground truth is the least rotation that stands it there (``sample.action_symmetry``).
-    A bowl's grasp model also sees its anchor tilted (``sample.anchor_rotation = "tilt"``), the hand's target
-    tilting with it, so that it has seen rims at the leans of the arbitrary poses."""
+    The bowl's and the mug's grasp models also see their anchor tilted (``sample.anchor_rotation`` "tilt",
+    the mug's after a yaw: "yaw_tilt"), the hand's target tilting with it, so that they have seen rims at the
+    leans of the arbitrary poses."""
     d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
          "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
     if phase == "grasp":
         d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
         if obj in TILTED_GRASP:
-            d.update({"sample.anchor_rotation": "tilt", "sample.anchor_max_angle_deg": 75.0})
+            d.update({"sample.anchor_rotation": TILTED_GRASP[obj], "sample.anchor_max_angle_deg": 75.0})
         elif obj in SYMMETRIC:
             d["sample.anchor_rotation"] = "none"
     else:
