@@ -19,7 +19,7 @@ help:
 	@echo "                                     (mug ~70 min each, bowl/bottle 30-70), 100-trial evals (~5 h on 2 cores)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
 	@echo "                                     errors (~2 h on 2 cores)"
-	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16)"
+	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16), their kernel floor"
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
 
