@@ -197,14 +197,7 @@ def _replayed_seconds(calls: collections.Counter, threads: int, repeats: int) ->
     torch.set_num_threads(threads)
     try:
         for (name, shapes), n in calls.items():
-            run = _replay(name, shapes)
-            run()
-            best = math.inf
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                run()
-                best = min(best, time.perf_counter() - t0)
-            total += n * best
+            total += n * min(interleaved_times({name: _replay(name, shapes)}, 1, repeats)[name])
     finally:
         torch.set_num_threads(before)
     return total
@@ -298,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             print(" | ".join(f"{c:>16}" for c in line))
     print(f"peak RSS {peak_rss_mb():.0f} MB; medians of the interleaved runs (min in brackets)")
     if args.floor and "bf16" in models:
-        serial = inference_model(models["bf16"], "bf16")
+        serial = ready["bf16"]  # its timing is done
         serial.concurrent_branches = False  # the profiler sees this thread's ops only
         step = kernel_floor(train_step(models["bf16"], "bf16", P_a, P_b, T_gt))
         pred = kernel_floor(lambda: predict(serial, "bf16", P_a[:1], P_b[:1]))
