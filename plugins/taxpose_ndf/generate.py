@@ -52,12 +52,12 @@ def generate_dataset(category: str, phase: str, n: int, out: Path, *, split: str
 
     from taxpose_cli.dataset import DatasetWriter
     from taxpose_cli.errors import TaxposeError
-    from taxpose_ndf.objects import GENERATOR_VERSION, ObjectLibrary
+    from taxpose_ndf.objects import FAMILY_VERSION, SPLIT_NAMES, ObjectLibrary
 
     if phase not in ("grasp", "place"):
         raise TaxposeError("--phase", f"{phase!r}; expected grasp or place")
-    if split not in ("train", "test"):
-        raise TaxposeError("--split", f"{split!r}; expected train or test")
+    if split not in SPLIT_NAMES:
+        raise TaxposeError("--split", f"{split!r}; expected {', '.join(SPLIT_NAMES)}")
     if gripper_view not in GRIPPER_VIEWS:
         raise TaxposeError("--gripper-view", f"{gripper_view!r}; expected one of {', '.join(GRIPPER_VIEWS)}")
     if n < 1:
@@ -68,7 +68,7 @@ def generate_dataset(category: str, phase: str, n: int, out: Path, *, split: str
     ObjectLibrary(category, objects).ids(split)  # fail early on a bad --object / --objects / split
     indices = [i for i in range(n) if i % shard_n == shard_i]
     settings = {"object": category, "phase": phase, "split": split, "n": n, "shard": f"{shard_i}/{shard_n}",
-                "objects": str(objects) if objects else f"procedural v{GENERATOR_VERSION}",
+                "objects": str(objects) if objects else FAMILY_VERSION,
                 "camera": [width, height]}
     if phase == "grasp":
         settings["gripper_view"] = gripper_view

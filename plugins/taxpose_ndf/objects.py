@@ -6,7 +6,7 @@ Layout of one instance, as ShapeNetCore v2 has it::
                                               box centre, y up (ShapeNet's convention)
     <root>/<id>/models/collision.obj          convex collision pieces, one OBJ object ("o") each, same frame
     <root>/<id>/models/geometry.json          features the demos need (procedural instances only)
-    <root>/splits.json                        {"train": [ids], "test": [ids]} (optional)
+    <root>/splits.json                        {"train": [ids], "val": [ids], "test": [ids]} (optional)
 
 Frames: the *file* frame is y up; the *upright* frame is the file frame rotated by +90° about x
 (``UPRIGHT_R``: file y -> upright z), as the NDF code stands ShapeNet meshes up. geometry.json is in the
@@ -28,20 +28,39 @@ from pathlib import Path
 
 import numpy as np
 
-GENERATOR_VERSION = 1  # bump when the procedural shapes change (it names the cache folder)
+from taxpose_ndf.shapes import FAMILY_VERSION, SPLIT_NAMES  # noqa: F401 (FAMILY_VERSION: re-exported)
+
+GENERATOR_VERSION = 2  # bump when the procedural shapes change (it names the cache folder)
 CATEGORIES = ("mug", "bowl", "bottle")
 SPLITS = {"mug": (102, 12), "bowl": (156, 18), "bottle": (316, 36)}  # train, test instances
+VAL_SPLITS = {"mug": 12, "bowl": 18, "bottle": 36}  # validation instances (numbered after the test ones)
 _CODE = {"mug": 1, "bowl": 2, "bottle": 3}
 UPRIGHT_R = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # Rx(+90°): file (y up) -> upright (z up)
 _POINT_KEYS = ("handle_centre", "handle_far")
 _DIRECTION_KEYS = ("handle_normal",)
 
 
-def instance_ids(category: str, split: str) -> list[str]:
-    """The procedural instance ids of a split: train and test are disjoint ranges of one numbering."""
+def _ranges(category: str) -> dict[str, range]:
     n_train, n_test = SPLITS[category]
-    rng = range(n_train) if split == "train" else range(n_train, n_train + n_test)
-    return [f"{category}_{i:04d}" for i in rng]
+    n_val = VAL_SPLITS[category]
+    return {"train": range(n_train), "test": range(n_train, n_train + n_test),
+            "val": range(n_train + n_test, n_train + n_test + n_val)}
+
+
+def instance_ids(category: str, split: str) -> list[str]:
+    """The procedural instance ids of a split: train, test and val are disjoint ranges of one numbering
+    (train first, then test, then val, so the train and test ids are those of version 1)."""
+    if split not in SPLIT_NAMES:
+        raise ValueError(f"split {split!r}; expected one of {', '.join(SPLIT_NAMES)}")
+    return [f"{category}_{i:04d}" for i in _ranges(category)[split]]
+
+
+def split_of(category: str, index: int) -> str:
+    """The split instance ``index`` belongs to: its shape is drawn from that split's region of the family."""
+    for split, r in _ranges(category).items():
+        if index in r:
+            return split
+    raise ValueError(f"{category} instance {index} is in no split")
 
 
 def make_instance(category: str, index: int):
@@ -51,7 +70,8 @@ def make_instance(category: str, index: int):
     """
     from taxpose_ndf.shapes import MAKERS
 
-    shape = MAKERS[category](np.random.default_rng([_CODE[category], GENERATOR_VERSION, index]))
+    shape = MAKERS[category](np.random.default_rng([_CODE[category], GENERATOR_VERSION, index]),
+                             split_of(category, index))
     lo, hi = shape.vertices.min(0), shape.vertices.max(0)
     c, k = (lo + hi) / 2, 1.0 / np.linalg.norm(hi - lo)
     g = {}
@@ -62,6 +82,8 @@ def make_instance(category: str, index: int):
             g[key] = list(v)
         elif isinstance(v, list):
             g[key] = [x * k for x in v]
+        elif isinstance(v, dict):  # family types, split axes, descriptors: dimensionless
+            g[key] = v
         else:
             g[key] = v * k
     g.update(category=category, axis_xy=(-c[:2] * k).tolist(), bottom_z=float(-c[2] * k),
@@ -104,7 +126,7 @@ def write_instance(folder: Path, category: str, index: int) -> Path:
     return folder
 
 
-def write_library(root: str | os.PathLike, category: str, splits=("train", "test")) -> Path:
+def write_library(root: str | os.PathLike, category: str, splits=("train", "val", "test")) -> Path:
     """Write every procedural instance of ``splits`` and ``splits.json`` under ``root``."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -149,7 +171,7 @@ class ObjectLibrary:
         self.root = default_root(category) if root is None else Path(root)
         if self.procedural:
             self.root.mkdir(parents=True, exist_ok=True)
-            self._splits = {s: instance_ids(category, s) for s in ("train", "test")}
+            self._splits = {s: instance_ids(category, s) for s in SPLIT_NAMES}
             return
         if not self.root.is_dir():
             raise TaxposeError(self.root, "no such folder of objects")
@@ -160,7 +182,7 @@ class ObjectLibrary:
         if splits_file.exists():
             try:
                 data = json.loads(splits_file.read_text())
-                self._splits = {s: [i for i in data.get(s, []) if i in found] for s in ("train", "test")}
+                self._splits = {s: [i for i in data.get(s, []) if i in found] for s in SPLIT_NAMES}
             except (json.JSONDecodeError, AttributeError) as err:
                 raise TaxposeError(splits_file, f"not a JSON object of id lists ({err})") from None
         elif len(found) < 2:
@@ -171,7 +193,7 @@ class ObjectLibrary:
                             "test": [i for k, i in enumerate(found) if k % 9 == 8] or found[-1:]}
 
     def ids(self, split: str) -> list[str]:
-        """The instance ids of ``split`` (train or test); none is a TaxposeError."""
+        """The instance ids of ``split`` (train, val or test); none is a TaxposeError."""
         if not self._splits.get(split):
             from taxpose_cli.errors import TaxposeError
 

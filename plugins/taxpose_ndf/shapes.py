@@ -19,7 +19,7 @@ import numpy as np
 SECTORS = 24  # azimuthal wedges of a shell's collision pieces
 RING = 12  # vertices around the handle tube
 PEG_DIAMETER = 2 * 0.0086
-PEG_MARGIN = 0.004  # the smallest clearance around the peg, at the smallest scale (2 mm a side)
+PEG_MARGIN = 0.0012  # the smallest clearance around the peg at the smallest scale (0.6 mm a side): "just fits"
 MIN_SCALE = {"mug": 0.175, "bowl": 0.15, "bottle": 0.2}  # the smallest per-trial scale (protocol)
 MAX_SCALE = {"mug": 0.35, "bowl": 0.325, "bottle": 0.35}
 GRIPPER_OPENING = 0.08
@@ -149,109 +149,305 @@ def _arc(centre, radius, a0, a1, n):
     return np.stack([centre[0] + radius * np.cos(a), np.zeros(n), centre[1] + radius * np.sin(a)], 1)
 
 
-def mug(rng: np.random.Generator) -> Shape:
-    """A mug: open-top tapered shell with a flat bottom, and a C-shaped handle tube on +x.
+def _fillet_path(corners, radii, n_arc: int = 7, n_seg: int = 3) -> np.ndarray:
+    """A centre line in the xz plane through ``corners`` ((x, z) points), each interior corner rounded by a
+    circular arc of its radius (shrunk where a segment is too short for it). Returns (P, 3) points, y = 0."""
+    P = np.asarray(corners, float)
+    out = [P[0]]
 
-    Rejection-sampled so that the handle's inner opening, at the smallest per-trial scale, is at least
-    the peg's diameter plus ``PEG_MARGIN``.
+    def straight(a, b):
+        return [a + (b - a) * t for t in np.linspace(0, 1, n_seg + 1)[1:]]
+
+    for i in range(1, len(P) - 1):
+        a, b, c = P[i - 1], P[i], P[i + 1]
+        la, lc = np.linalg.norm(b - a), np.linalg.norm(c - b)
+        d1, d2 = (b - a) / la, (c - b) / lc
+        turn = np.arccos(np.clip(d1 @ d2, -1.0, 1.0))
+        if turn < 1e-6:
+            out += straight(out[-1], b)
+            continue
+        tl = min(radii[i - 1] * np.tan(turn / 2), 0.45 * la, 0.45 * lc)
+        R = tl / np.tan(turn / 2)
+        p1, p2 = b - d1 * tl, b + d2 * tl
+        side = np.sign(d1[0] * d2[1] - d1[1] * d2[0])
+        centre = p1 + R * side * np.array([-d1[1], d1[0]])
+        a0 = np.arctan2(*(p1 - centre)[::-1])
+        da = (np.arctan2(*(p2 - centre)[::-1]) - a0 + np.pi) % (2 * np.pi) - np.pi
+        arc = [centre + R * np.array([np.cos(a0 + da * t), np.sin(a0 + da * t)]) for t in np.linspace(0, 1, n_arc)]
+        out += straight(out[-1], p1) + arc[1:]
+    out += straight(out[-1], P[-1])
+    out = np.array(out)
+    return np.stack([out[:, 0], np.zeros(len(out)), out[:, 1]], 1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Families and splits.
+#
+# Each category has two *split axes*, design parameters normalised to [0, 1]. The test instances come from one
+# corner of that square (both axes within CORNER of their ends), the validation instances from another; the
+# training instances from everywhere else, kept TEST_GAP (VAL_GAP) away from the test (validation) corner, so a
+# test instance is farther from training than a validation one, and both farther than training instances are
+# from each other. Every other parameter (and every profile / handle / shoulder type) is drawn from its full
+# range in every split, so every type appears in training.
+# ---------------------------------------------------------------------------------------------------------------
+
+FAMILY_VERSION = "ndf-families-v2"
+SPLIT_NAMES = ("train", "val", "test")
+SPLIT_AXES = {"mug": ("handle_height", "peg_room"), "bowl": ("depth", "squareness"), "bottle": ("width", "mouth")}
+CORNERS = {  # +1: the axis's high end, -1: its low end
+    "mug": {"test": (1, -1), "val": (-1, -1)},  # tight handles mounted high / low
+    "bowl": {"test": (1, 1), "val": (-1, 1)},  # deep straight-walled basins / shallow straight-walled dishes
+    "bottle": {"test": (1, 1), "val": (1, -1)},  # wide bodies with wide mouths (jars) / with narrow necks (flasks)
+}
+CORNER, TEST_GAP, VAL_GAP = 0.2, 0.15, 0.05
+
+
+def _in_corner(u, corner, t: float) -> bool:
+    return all((x >= 1 - t) if s > 0 else (x <= t) for x, s in zip(u, corner))
+
+
+def in_split(category: str, split: str, u) -> bool:
+    """Whether split-axis values ``u`` (two numbers in [0, 1]) lie in ``split``'s region of ``category``."""
+    c = CORNERS[category]
+    if not all(0.0 <= x <= 1.0 for x in u):
+        return False
+    if split == "test":
+        return _in_corner(u, c["test"], CORNER)
+    if split == "val":
+        return _in_corner(u, c["val"], CORNER)
+    return not _in_corner(u, c["test"], CORNER + TEST_GAP) and not _in_corner(u, c["val"], CORNER + VAL_GAP)
+
+
+def _draw_axes(category: str, split: str, rng: np.random.Generator) -> tuple[float, float]:
+    if split in ("test", "val"):
+        return tuple(float(rng.uniform(1 - CORNER, 1) if s > 0 else rng.uniform(0, CORNER))
+                     for s in CORNERS[category][split])
+    while True:
+        u = tuple(float(x) for x in rng.uniform(0, 1, 2))
+        if in_split(category, "train", u):
+            return u
+
+
+def _u(x: float, lo: float, hi: float) -> float:
+    return (x - lo) / (hi - lo)
+
+
+def _pick(rng, options):
+    return options[int(rng.integers(len(options)))]
+
+
+# Descriptors: dimensionless shape numbers with the category's full ranges (for neighbour distances).
+MUG_PROFILES = {  # aspect H / (2 r_top), taper r_bottom / r_top, bulge (radius added at mid-height / r_top)
+    "straight": ((0.9, 1.3), (0.97, 1.03), (0.0, 0.0)),
+    "tapered": ((0.9, 1.3), (0.72, 0.88), (0.0, 0.0)),
+    "barrel": ((0.85, 1.2), (0.88, 1.0), (0.08, 0.16)),
+    "squat": ((0.55, 0.8), (0.95, 1.15), (0.0, 0.04)),
+    "tall": ((1.4, 1.9), (0.88, 1.0), (0.0, 0.0)),
+}
+MUG_HANDLES = {  # inner opening: radial width w / r_top; vertical h / H (ear: h / w); centre-line corner radius
+    "C": ((0.40, 0.90), (0.40, 0.62)),
+    "D": ((0.35, 0.75), (0.52, 0.70)),
+    "ear": ((0.28, 0.60), (1.0, 1.3)),
+    "angular": ((0.40, 0.90), (0.42, 0.64)),
+}
+PEG_ROOM_MAX = 0.014  # the largest clearance (opening − peg) at the smallest scale; the smallest is PEG_MARGIN
+DESCRIPTORS = {
+    "mug": {"aspect": (0.55, 1.9), "taper": (0.72, 1.15), "bulge": (0.0, 0.16), "wall": (0.08, 0.14),
+            "tube": (0.10, 0.20), "opening_w": (0.28, 0.90), "opening_h": (0.28, 0.8), "handle_z": (0.3, 0.8),
+            "peg_room": (PEG_MARGIN, PEG_ROOM_MAX)},
+    "bowl": {"depth": (0.25, 0.9), "squareness": (1.3, 4.0), "foot": (0.3, 0.55), "wall": (0.045, 0.075),
+             "foot_height": (0.06, 0.14)},
+    "bottle": {"slenderness": (4.7, 8.0), "mouth": (0.25, 0.8), "neck": (0.06, 0.28), "shoulder": (0.025, 0.38),
+               "belly": (0.0, 0.08)},
+}
+
+
+def _mug_outer(r_top, H, taper, bulge):
+    r_bot = taper * r_top
+    return lambda z: r_bot + (r_top - r_bot) * z / H + bulge * r_top * np.sin(np.pi * np.clip(z / H, 0, 1))
+
+
+def mug(rng: np.random.Generator, split: str = "train") -> Shape:
+    """A mug of one of the profile types (straight, tapered, barrel, squat, tall) with one of the handle types
+    (C, D, ear, angular) on +x, its opening facing ±y.
+
+    Split axes: the handle's height on the body (0: as low as it fits, 1: as high) and its peg room, the
+    clearance (inner opening − the 17 mm peg) at the smallest per-trial scale, from PEG_MARGIN (just fits) to
+    PEG_ROOM_MAX. Everything else (types included) is drawn from its full range.
     """
-    for _ in range(1000):
-        r_top = rng.uniform(0.055, 0.080)
-        H = rng.uniform(0.12, 0.18)
-        r_bot = r_top * rng.uniform(0.85, 1.15)
-        wall = rng.uniform(0.006, 0.010)
-        rt = rng.uniform(0.007, 0.012)  # handle tube radius
-        w = rng.uniform(0.028, 0.045)  # inner opening, radial
-        h = min(rng.uniform(0.05, 0.10), 0.72 * H - 2 * rt)  # inner opening, vertical
-        r_max = max(r_top, r_bot)
-        diag = np.sqrt((r_max + 0.5 * (r_top + r_bot) + w + 2 * rt) ** 2 + (2 * r_max) ** 2 + H ** 2)
-        if min(w, h) * MIN_SCALE["mug"] / diag >= PEG_DIAMETER + PEG_MARGIN:
-            break
-    else:  # pragma: no cover
-        raise RuntimeError("no mug parameters give the peg room")
-    base = 1.2 * wall
-    r_out = lambda z: r_bot + (r_top - r_bot) * z / H  # noqa: E731
-    profile = np.array([[0, 0], [r_bot, 0], [r_top, H], [r_top - wall, H],
-                        [r_out(base) - wall, base], [0, base]])
-    shell = _revolve(profile, 64)
-    zc = 0.525 * H
-    z_top, z_bot = zc + h / 2 + rt, zc - h / 2 - rt
-    u_far = r_out(zc) + w + rt
-    Rc = 0.5 * w + rt  # centre-line corner radius (inner corner radius w / 2)
-    path = np.concatenate([
-        np.stack([np.linspace(r_out(z_top) - wall / 2, u_far - Rc, 4), np.zeros(4), np.full(4, z_top)], 1)[:-1],
-        _arc((u_far - Rc, z_top - Rc), Rc, np.pi / 2, 0, 7)[:-1],
-        np.stack([np.full(4, u_far), np.zeros(4), np.linspace(z_top - Rc, z_bot + Rc, 4)], 1)[:-1],
-        _arc((u_far - Rc, z_bot + Rc), Rc, 0, -np.pi / 2, 7)[:-1],
-        np.stack([np.linspace(u_far - Rc, r_out(z_bot) - wall / 2, 4), np.zeros(4), np.full(4, z_bot)], 1)])
-    tv, tf, tube_pieces = _tube(path, rt)
-    verts, faces = _merge([shell, (tv, tf)])
-    outer = np.array([[r_bot, 0.0], [r_top, H]])
-    inner = np.array([[r_bot - wall, 0.0], [r_top - wall, H]])
-    pieces = _shell_pieces(outer, inner) + [_disc(r_bot - wall, 0.0, base)] + tube_pieces
-    geometry = {
-        "height": H, "rim_outer_radius": r_top, "rim_inner_radius": r_top - wall, "wall": wall,
-        "bottom_radius": r_bot, "handle_tube_radius": rt,
-        "handle_opening": [w, h],  # inner opening: radial width, vertical height
-        "handle_centre": [r_out(zc) + w / 2, 0.0, zc],  # centre of the inner opening
-        "handle_normal": [0.0, 1.0, 0.0],  # axis through the opening
-        "handle_far": [u_far - rt, 0.0, zc],  # the opening's inner edge farthest from the body
-    }
-    return Shape(verts, faces, pieces, geometry)
+    for _ in range(5000):
+        a, b = _draw_axes("mug", split, rng)
+        profile, handle = _pick(rng, list(MUG_PROFILES)), _pick(rng, list(MUG_HANDLES))
+        (A0, A1), (T0, T1), (B0, B1) = MUG_PROFILES[profile]
+        r_top = 0.05
+        A, taper, bulge = rng.uniform(A0, A1), rng.uniform(T0, T1), rng.uniform(B0, B1)
+        H = 2 * A * r_top
+        wall = r_top * rng.uniform(0.08, 0.14)
+        rt = r_top * rng.uniform(0.10, 0.20)
+        (w0, w1), (h0, h1) = MUG_HANDLES[handle]
+        hq = rng.uniform(h0, h1)
+        slant = rng.uniform(0.15, 0.3)
+        r_out = _mug_outer(r_top, H, taper, bulge)
+        r_max = max(r_out(z) for z in np.linspace(0, H, 33))
+        room = PEG_MARGIN + b * (PEG_ROOM_MAX - PEG_MARGIN)
+        w = w0 * r_top
+        for _ in range(30):  # w / diag(w) · MIN_SCALE = peg + room (diag grows slowly with w: a contraction)
+            h = hq * w if handle == "ear" else hq * H
+            diag = np.sqrt((r_max + r_max + w + 2 * rt + 0.002) ** 2 + (2 * r_max) ** 2 + H ** 2)
+            w = (PEG_DIAMETER + room) / MIN_SCALE["mug"] * diag
+        if not w0 <= w / r_top <= w1:
+            continue
+        h = hq * w if handle == "ear" else hq * H
+        z_lo, z_hi = 0.06 * H + h / 2 + rt, 0.96 * H - h / 2 - rt
+        if z_hi - z_lo < 0.06 * H:
+            continue
+        zc = z_lo + a * (z_hi - z_lo)
+        zt, zb = zc + h / 2 + rt, zc - h / 2 - rt  # centre lines of the upper and lower bars
+        band = np.linspace(zb - rt, zt + rt, 17)
+        r_band = max(r_out(z) for z in band)
+        uf = r_band + w + rt  # the far side's centre line
+        xs_t, xs_b = r_out(zt) - wall / 2, r_out(zb) - wall / 2
+        if handle == "angular":
+            s = slant * h
+            corners = [(xs_t, zt), (uf, zt), (uf, zb + s), (xs_b, zb)]
+            radii = [1.1 * rt, 1.1 * rt]
+            run = uf - xs_b
+            bottom_inner = zb + s * (1 - rt / run) + rt * np.sqrt(1 + (s / run) ** 2)
+            h_far = zt - rt - bottom_inner
+            z_seat = (zt - rt + bottom_inner) / 2
+        else:
+            k = {"C": 0.5, "D": 0.22, "ear": 0.5}[handle]
+            corners = [(xs_t, zt), (uf, zt), (uf, zb), (xs_b, zb)]
+            radii = [k * w + rt] * 2
+            h_far, z_seat = h, zc
+        if h_far < 1.05 * w:  # the peg's seat is limited by the opening's width alone
+            continue
+        # the body: an open-top shell, flat bottom
+        zs = np.linspace(0, H, 13)
+        base = 1.2 * wall
+        outer = np.stack([[r_out(z) for z in zs], zs], 1)
+        inner = np.stack([[r_out(z) - wall for z in zs], zs], 1)
+        rim_in = r_out(H) - wall
+        keep = inner[:, 1] > base + 1e-9
+        profile_rz = np.concatenate([[[0.0, 0.0]], outer, inner[keep][::-1],
+                                     [[r_out(base) - wall, base], [0.0, base]]])
+        shell = _revolve(profile_rz, 64)
+        path = _fillet_path(corners, radii)
+        tv, tf, tube_pieces = _tube(path, rt)
+        verts, faces = _merge([shell, (tv, tf)])
+        lo, hi = verts.min(0), verts.max(0)
+        diag = float(np.linalg.norm(hi - lo))
+        u_room = _u(w / diag * MIN_SCALE["mug"] - PEG_DIAMETER, PEG_MARGIN, PEG_ROOM_MAX)
+        if not in_split("mug", split, (a, u_room)):
+            continue
+        k = np.arange(0, 13, 3)
+        pieces = (_shell_pieces(outer[k], inner[k]) + [_disc(min(r_out(0), r_out(base)) - wall, 0.0, base)]
+                  + tube_pieces)
+        geometry = {
+            "height": H, "rim_outer_radius": r_out(H), "rim_inner_radius": rim_in, "wall": wall,
+            "bottom_radius": r_out(0), "handle_tube_radius": rt,
+            "handle_opening": [w, h_far],  # inner opening at its seat: radial width, vertical height
+            "handle_centre": [r_band + w / 2, 0.0, z_seat],  # the centre of the peg's seat (a circle of diameter w)
+            "handle_normal": [0.0, 1.0, 0.0],  # axis through the opening
+            "handle_far": [uf - rt, 0.0, z_seat],  # the opening's inner edge farthest from the body
+            "family": {"profile": profile, "handle": handle},
+            "split_axes": {"handle_height": a, "peg_room": u_room},
+            "descriptors": {"aspect": A, "taper": taper, "bulge": bulge, "wall": wall / r_top, "tube": rt / r_top,
+                            "opening_w": w / r_top, "opening_h": h_far / H, "handle_z": z_seat / H,
+                            "peg_room": w / diag * MIN_SCALE["mug"] - PEG_DIAMETER},
+        }
+        return Shape(verts, faces, pieces, geometry)
+    raise RuntimeError(f"no {split} mug parameters found")  # pragma: no cover
 
 
-def bowl(rng: np.random.Generator) -> Shape:
-    """A bowl: a curved shell (horizontal at the foot, vertical at the rim) on a foot ring."""
-    R = rng.uniform(0.07, 0.11)
-    H = rng.uniform(0.045, 0.085)
-    t = rng.uniform(0.005, 0.008)
-    rf = R * rng.uniform(0.38, 0.5)  # foot ring outer radius
-    fh = rng.uniform(0.006, 0.010)  # foot ring height
+def _superellipse(x0, z0, x1, z1, n, k=13):
+    """A quarter superellipse from (x0, z0) (horizontal there) to (x1, z1) (vertical there): n = 1 a straight
+    line (a flared, conical wall), 2 a quarter ellipse (rounded), large n a box corner (straight walls)."""
+    t = np.linspace(0, np.pi / 2, k)
+    return np.stack([x0 + (x1 - x0) * np.sin(t) ** (2 / n), z0 + (z1 - z0) * (1 - np.cos(t) ** (2 / n))], 1)
+
+
+def bowl(rng: np.random.Generator, split: str = "train") -> Shape:
+    """A bowl on a foot ring, from shallow plates to deep basins, flared (conical) to straight-walled.
+
+    Split axes: depth (rim height / rim radius, 0.25 a plate … 0.9 a basin) and squareness (the wall's
+    superellipse exponent, 1.3 flared … 4 straight-walled).
+    """
+    a, b = _draw_axes("bowl", split, rng)
+    R = 0.1
+    d = 0.25 + a * (0.9 - 0.25)
+    n = 1.3 + b * (4.0 - 1.3)
+    H = d * R
+    t = R * rng.uniform(0.045, 0.075)
+    rf = R * rng.uniform(0.3, 0.55)  # foot ring outer radius
+    fh = max(H * rng.uniform(0.06, 0.14), 0.015 * R)  # foot ring height
     ft = 1.2 * t  # foot ring thickness
-    s = np.linspace(0, 1, 9)
-    outer = np.stack([rf + (R - rf) * np.sin(s * np.pi / 2), fh + (H - fh) * (1 - np.cos(s * np.pi / 2))], 1)
-    ri0 = rf - t
-    inner = np.stack([ri0 + (R - t - ri0) * np.sin(s * np.pi / 2),
-                      fh + t + (H - fh - t) * (1 - np.cos(s * np.pi / 2))], 1)
-    inner[-1, 1] = H
-    profile = np.concatenate([[[0, fh], [rf - ft, fh], [rf - ft, 0], [rf, 0]], outer,
-                              inner[::-1], [[0, fh + t]]])
-    # counter-clockwise in (r, z): out along the bottom, up the outside, down the inside to the axis
+    outer = _superellipse(rf, fh, R, H, n)
+    slope = np.arctan2(*(outer[-1] - outer[-2])[::-1])  # the rim's wall angle from horizontal
+    t_rim = t / max(np.sin(slope), 0.5)
+    inner = _superellipse(rf - t, fh + t, R - t_rim, H, n)
+    profile = np.concatenate([[[0, fh], [rf - ft, fh], [rf - ft, 0], [rf, 0]], outer, inner[::-1], [[0, fh + t]]])
     verts, faces = _revolve(profile, 64)
-    k = np.linspace(0, len(s) - 1, 6).round().astype(int)
+    k = np.arange(0, len(outer), 2)
     pieces = _shell_pieces(outer[k], inner[k])
-    pieces.append(_disc(ri0 + 1e-4, fh, fh + t))
+    pieces.append(_disc(rf - t + 1e-4, fh, fh + t))
     pieces += _shell_pieces(np.array([[rf, 0.0], [rf, fh]]), np.array([[rf - ft, 0.0], [rf - ft, fh]]), 16)
-    geometry = {"height": H, "rim_outer_radius": R, "rim_inner_radius": R - t, "wall": t,
-                "foot_radius": rf}
+    family = {"profile": "flared" if n < 1.9 else "rounded" if n < 2.8 else "straight",
+              "depth": "plate" if d < 0.42 else "bowl" if d < 0.68 else "basin"}
+    geometry = {"height": H, "rim_outer_radius": R, "rim_inner_radius": R - t_rim, "wall": t, "foot_radius": rf,
+                "family": family, "split_axes": {"depth": a, "squareness": b},
+                "descriptors": {"depth": d, "squareness": n, "foot": rf / R, "wall": t / R,
+                                "foot_height": fh / H}}
     return Shape(verts, faces, pieces, geometry)
 
 
-def bottle(rng: np.random.Generator, max_diameter: float = 0.9 * GRIPPER_OPENING) -> Shape:
-    """A bottle: a cylindrical body, a rounded shoulder, a neck with a lip.
+BOTTLE_SHOULDERS = {"round": (0.08, 0.16), "flat": (0.025, 0.05), "none": (0.22, 0.38)}  # height / H
 
-    Rejection-sampled so that the body, at the largest per-trial scale, fits the gripper's opening
-    with a margin (``max_diameter``).
+
+def bottle(rng: np.random.Generator, split: str = "train", max_diameter: float = 0.9 * GRIPPER_OPENING) -> Shape:
+    """A bottle: a body (cylindrical or bellied), a shoulder (round, flat, or none: a long smooth taper), a neck
+    with a lip. From slender wine bottles to the widest jugs and jars whose body still fits the gripper.
+
+    Split axes: width (the body's height-to-diameter ratio, 8 slender … 4.7 the widest whose body, at the
+    largest per-trial scale, fits ``max_diameter``) and mouth (neck radius / body radius, 0.25 … 0.8).
     """
     for _ in range(1000):
-        rb, H = rng.uniform(0.022, 0.034), rng.uniform(0.16, 0.28)
-        diag = np.sqrt(2 * (2 * rb) ** 2 + H ** 2)
-        if 2 * rb / diag * MAX_SCALE["bottle"] <= max_diameter:
-            break
-    else:  # pragma: no cover - the acceptance rate is about 25 %
-        raise RuntimeError("no bottle parameters fit the gripper opening")
-    rn = rb * rng.uniform(0.35, 0.5)
-    hb = H * rng.uniform(0.55, 0.68)  # body height
-    hs = H * rng.uniform(0.12, 0.18)  # shoulder height
-    ch = 0.1 * rb  # bottom chamfer
-    s = np.linspace(0, 1, 7)[1:]
-    shoulder = np.stack([rn + (rb - rn) * np.cos(s * np.pi / 2), hb + hs * np.sin(s * np.pi / 2)], 1)
-    lip = min(0.012, 0.3 * (H - hb - hs))
-    outer = np.concatenate([[[rb - ch, 0.0], [rb, ch], [rb, hb]], shoulder,
-                            [[rn, H - lip], [rn * 1.15, H - lip], [rn * 1.15, H]]])
-    verts, faces = _revolve(np.concatenate([[[0.0, 0.0]], outer, [[0.0, H]]]), 48)
-    geometry = {"height": H, "body_radius": rb, "body_height": hb, "neck_radius": rn}
-    return Shape(verts, faces, _solid_pieces(outer), geometry)
+        a, b = _draw_axes("bottle", split, rng)
+        shoulder = _pick(rng, list(BOTTLE_SHOULDERS))
+        H = 0.25
+        k = 8.0 - a * (8.0 - 4.7)
+        rb = H / (2 * k)
+        m = 0.25 + b * (0.8 - 0.25)
+        rn = m * rb
+        ln = rng.uniform(0.06, 0.28)
+        hs = H * rng.uniform(*BOTTLE_SHOULDERS[shoulder])
+        belly = rng.uniform(0.0, 0.08)
+        hb = H * (1 - ln) - hs
+        if hb < 0.35 * H:
+            continue
+        r_body = lambda z: rb * (1 - belly * ((z / hb - 0.4) / 0.6) ** 2)  # noqa: E731
+        ch = 0.1 * rb
+        zs = np.linspace(ch, hb, 7)
+        body = np.stack([[r_body(z) for z in zs], zs], 1)
+        s = np.linspace(0, 1, 9)[1:]
+        r_s = r_body(hb)
+        if shoulder == "none":  # a smooth cosine taper, vertical at both ends
+            sh = np.stack([rn + (r_s - rn) * (1 + np.cos(np.pi * s)) / 2, hb + hs * s], 1)
+        else:
+            sh = np.stack([rn + (r_s - rn) * np.cos(s * np.pi / 2), hb + hs * np.sin(s * np.pi / 2)], 1)
+        lip = min(0.04 * H, 0.3 * (H - hb - hs))
+        outer = np.concatenate([[[r_body(0) - ch, 0.0]], body, sh,
+                                [[rn, H - lip], [rn * 1.12, H - lip], [rn * 1.12, H]]])
+        verts, faces = _revolve(np.concatenate([[[0.0, 0.0]], outer, [[0.0, H]]]), 48)
+        diag = float(np.linalg.norm(verts.max(0) - verts.min(0)))
+        if 2 * rb / diag * MAX_SCALE["bottle"] > max_diameter:
+            continue
+        family = {"shoulder": shoulder, "body": "bellied" if belly > 0.04 else "cylindrical"}
+        geometry = {"height": H, "body_radius": rb, "body_height": hb, "neck_radius": rn, "family": family,
+                    "split_axes": {"width": a, "mouth": b},
+                    "descriptors": {"slenderness": k, "mouth": m, "neck": ln, "shoulder": hs / H, "belly": belly}}
+        return Shape(verts, faces, _solid_pieces(outer), geometry)
+    raise RuntimeError(f"no {split} bottle parameters fit the gripper opening")  # pragma: no cover
 
 
 MAKERS = {"mug": mug, "bowl": bowl, "bottle": bottle}
