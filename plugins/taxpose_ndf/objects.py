@@ -249,3 +249,140 @@ def _quiet():
     from taxpose_cli.quiet import silenced
 
     return silenced(1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# How far each instance is from training: nearest-training-neighbour distances per split.
+# ---------------------------------------------------------------------------------------------------------------
+
+def _param_vector(category: str, geometry: dict) -> np.ndarray:
+    """An instance's design in a normalised parameter space: each descriptor scaled by the category's range
+    to [0, 1], and each family type one-hot with entries 1/√2 (a differing type adds 1 to the squared distance,
+    as much as one descriptor across its whole range)."""
+    from taxpose_ndf.shapes import BOTTLE_SHOULDERS, DESCRIPTORS, MUG_HANDLES, MUG_PROFILES
+
+    ranges = DESCRIPTORS[category]
+    x = [_unit(geometry["descriptors"][k], *ranges[k]) for k in ranges]
+    types = {"mug": {"profile": list(MUG_PROFILES), "handle": list(MUG_HANDLES)},
+             "bowl": {"profile": ["flared", "rounded", "straight"], "depth": ["plate", "bowl", "basin"]},
+             "bottle": {"shoulder": list(BOTTLE_SHOULDERS), "body": ["cylindrical", "bellied"]}}[category]
+    for key, options in types.items():
+        x += [float(geometry["family"][key] == o) / np.sqrt(2) for o in options]
+    return np.array(x)
+
+
+def _unit(v: float, lo: float, hi: float) -> float:
+    return (v - lo) / (hi - lo)
+
+
+def _surface(category: str, index: int, points: int) -> np.ndarray:
+    import trimesh
+
+    v, f, _, _ = make_instance(category, index)
+    pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), points, seed=index)
+    return np.asarray(pts)
+
+
+DENSE = 8192  # surface samples per instance that the Chamfer distance's query points are looked up in
+
+
+def neighbour_report(category: str, splits=SPLIT_NAMES, chamfer: bool = True, points: int = 1024) -> dict:
+    """Each instance's distance to its nearest *training* instance (a training instance: the nearest other one).
+
+    Three distances: ``axes`` in the two split axes (the plane the split regions are cut from), ``params`` in
+    the normalised parameter space (:func:`_param_vector`: every descriptor and type), and ``chamfer``, the
+    symmetric Chamfer distance (mean nearest-point distance, both ways, averaged) from ``points`` surface
+    samples of one normalised mesh (unit diagonal, upright frame) to ``DENSE`` samples of the other (dense,
+    so that the sampling's own spacing, the distance's floor, is small: about 0.003). Deterministic. Returns
+    ``{"category", "version", "splits": {split: {"summary": {...}, "instances": [...]}}}``.
+    """
+    from scipy.spatial import cKDTree
+
+    from taxpose_ndf.shapes import FAMILY_VERSION, SPLIT_AXES
+
+    ids = {s: instance_ids(category, s) for s in splits if s in SPLIT_NAMES}
+    ids["train"] = instance_ids(category, "train")
+    index = {i: int(i.rsplit("_", 1)[1]) for s in ids for i in ids[s]}
+    geo = {i: make_instance(category, k)[3] for i, k in index.items()}
+    axes = {i: np.array([geo[i]["split_axes"][a] for a in SPLIT_AXES[category]]) for i in geo}
+    params = {i: _param_vector(category, geo[i]) for i in geo}
+    train = ids["train"]
+    A_train = np.stack([axes[i] for i in train])
+    P_train = np.stack([params[i] for i in train])
+    if chamfer:
+        surf = {i: _surface(category, k, DENSE) for i, k in index.items()}
+        trees = {i: cKDTree(surf[i]) for i in surf}
+    out = {"category": category, "version": FAMILY_VERSION, "split_axes": list(SPLIT_AXES[category]),
+           "points": points if chamfer else None, "splits": {}}
+    for split in [s for s in splits if s in ids]:
+        rows = []
+        for i in ids[split]:
+            others = [k for k, j in enumerate(train) if j != i]
+            da = np.linalg.norm(A_train[others] - axes[i], axis=1)
+            dp = np.linalg.norm(P_train[others] - params[i], axis=1)
+            row = {"id": i, "family": geo[i]["family"], "split_axes": geo[i]["split_axes"],
+                   "axes": float(da.min()), "params": float(dp.min()), "params_nearest": train[others[dp.argmin()]]}
+            if chamfer:
+                q = slice(None, None, DENSE // points)  # query points: a subset of each dense sample
+                dc = np.array([(trees[train[k]].query(surf[i][q])[0].mean()
+                                + trees[i].query(surf[train[k]][q])[0].mean()) / 2 for k in others])
+                row.update(chamfer=float(dc.min()), chamfer_nearest=train[others[dc.argmin()]])
+            rows.append(row)
+        keys = ("axes", "params") + (("chamfer",) if chamfer else ())
+        summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "median": float(np.median([r[k] for r in rows])),
+                       "min": float(np.min([r[k] for r in rows])), "max": float(np.max([r[k] for r in rows]))}
+                   for k in keys}
+        out["splits"][split] = {"n": len(rows), "summary": summary, "instances": rows}
+    return out
+
+
+def print_report(report: dict, console=None, instances: bool = True) -> None:
+    """The report as Rich tables: a summary per split, then the val and test instances one by one."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    keys = [k for k in ("axes", "params", "chamfer") if k in next(iter(report["splits"].values()))["summary"]]
+    t = Table(title=f"{report['category']} ({report['version']}): nearest-training-neighbour distance, "
+                    f"mean [min–max] (train: nearest other training instance)")
+    t.add_column("split")
+    t.add_column("n")
+    for k in keys:
+        t.add_column({"axes": f"split axes ({', '.join(report['split_axes'])})", "params": "parameters",
+                      "chamfer": "Chamfer (unit diagonal)"}[k])
+    for split, r in report["splits"].items():
+        s = r["summary"]
+        t.add_row(split, str(r["n"]), *[f"{s[k]['mean']:.3f} [{s[k]['min']:.3f}–{s[k]['max']:.3f}]" for k in keys])
+    console.print(t)
+    if not instances:
+        return
+    for split in [s for s in ("val", "test") if s in report["splits"]]:
+        t = Table(title=f"{report['category']} {split} instances")
+        for col in ("id", "family", "split axes", *keys, "nearest (params)"):
+            t.add_column(col)
+        for r in report["splits"][split]["instances"]:
+            t.add_row(r["id"], "/".join(r["family"].values()),
+                      ", ".join(f"{v:.2f}" for v in r["split_axes"].values()),
+                      *[f"{r[k]:.3f}" for k in keys], r["params_nearest"])
+        console.print(t)
+
+
+def main(argv=None) -> None:
+    """``python -m taxpose_ndf.objects [--object mug] [--json out.json] [--no-chamfer]``: the neighbour report."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m taxpose_ndf.objects", description=main.__doc__)
+    ap.add_argument("--object", action="append", choices=CATEGORIES, help="category (repeatable; default all)")
+    ap.add_argument("--json", help="write the reports (a list) as JSON here")
+    ap.add_argument("--no-chamfer", action="store_true", help="skip the (slower) Chamfer distances")
+    args = ap.parse_args(argv)
+    reports = []
+    for c in args.object or CATEGORIES:
+        reports.append(neighbour_report(c, chamfer=not args.no_chamfer))
+        print_report(reports[-1])
+    if args.json:
+        Path(args.json).write_text(json.dumps(reports, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -193,9 +193,9 @@ def _fillet_path(corners, radii, n_arc: int = 7, n_seg: int = 3) -> np.ndarray:
 
 FAMILY_VERSION = "ndf-families-v2"
 SPLIT_NAMES = ("train", "val", "test")
-SPLIT_AXES = {"mug": ("handle_height", "peg_room"), "bowl": ("depth", "squareness"), "bottle": ("width", "mouth")}
+SPLIT_AXES = {"mug": ("aspect", "taper"), "bowl": ("depth", "squareness"), "bottle": ("width", "mouth")}
 CORNERS = {  # +1: the axis's high end, -1: its low end
-    "mug": {"test": (1, -1), "val": (-1, -1)},  # tight handles mounted high / low
+    "mug": {"test": (1, -1), "val": (-1, -1)},  # tall / squat bodies with narrow bottoms
     "bowl": {"test": (1, 1), "val": (-1, 1)},  # deep straight-walled basins / shallow straight-walled dishes
     "bottle": {"test": (1, 1), "val": (1, -1)},  # wide bodies with wide mouths (jars) / with narrow necks (flasks)
 }
@@ -237,13 +237,9 @@ def _pick(rng, options):
 
 
 # Descriptors: dimensionless shape numbers with the category's full ranges (for neighbour distances).
-MUG_PROFILES = {  # aspect H / (2 r_top), taper r_bottom / r_top, bulge (radius added at mid-height / r_top)
-    "straight": ((0.9, 1.3), (0.97, 1.03), (0.0, 0.0)),
-    "tapered": ((0.9, 1.3), (0.72, 0.88), (0.0, 0.0)),
-    "barrel": ((0.85, 1.2), (0.88, 1.0), (0.08, 0.16)),
-    "squat": ((0.55, 0.8), (0.95, 1.15), (0.0, 0.04)),
-    "tall": ((1.4, 1.9), (0.88, 1.0), (0.0, 0.0)),
-}
+MUG_ASPECT, MUG_TAPER = (0.55, 1.9), (0.72, 1.15)  # H / (2 r_top); r_bottom / r_top
+MUG_BARREL = 0.35  # the share of barrel bodies (a bulge of 8–16 % of the radius at mid-height; else 0–3 %)
+MUG_PROFILES = ("squat", "tall", "barrel", "tapered", "straight")  # named by the body's numbers (_mug_profile)
 MUG_HANDLES = {  # inner opening: radial width w / r_top; vertical h / H (ear: h / w); centre-line corner radius
     "C": ((0.40, 0.90), (0.40, 0.62)),
     "D": ((0.35, 0.75), (0.52, 0.70)),
@@ -254,7 +250,7 @@ PEG_ROOM_MAX = 0.014  # the largest clearance (opening − peg) at the smallest 
 DESCRIPTORS = {
     "mug": {"aspect": (0.55, 1.9), "taper": (0.72, 1.15), "bulge": (0.0, 0.16), "wall": (0.08, 0.14),
             "tube": (0.10, 0.20), "opening_w": (0.28, 0.90), "opening_h": (0.28, 0.8), "handle_z": (0.3, 0.8),
-            "peg_room": (PEG_MARGIN, PEG_ROOM_MAX)},
+            "peg_room": (PEG_MARGIN, PEG_ROOM_MAX), "handle_height": (0.0, 1.0)},
     "bowl": {"depth": (0.25, 0.9), "squareness": (1.3, 4.0), "foot": (0.3, 0.55), "wall": (0.045, 0.075),
              "foot_height": (0.06, 0.14)},
     "bottle": {"slenderness": (4.7, 8.0), "mouth": (0.25, 0.8), "neck": (0.06, 0.28), "shoulder": (0.025, 0.38),
@@ -267,29 +263,42 @@ def _mug_outer(r_top, H, taper, bulge):
     return lambda z: r_bot + (r_top - r_bot) * z / H + bulge * r_top * np.sin(np.pi * np.clip(z / H, 0, 1))
 
 
-def mug(rng: np.random.Generator, split: str = "train") -> Shape:
-    """A mug of one of the profile types (straight, tapered, barrel, squat, tall) with one of the handle types
-    (C, D, ear, angular) on +x, its opening facing ±y.
+def _mug_profile(aspect: float, taper: float, bulge: float) -> str:
+    if aspect < 0.8:
+        return "squat"
+    if aspect > 1.4:
+        return "tall"
+    if bulge > 0.06:
+        return "barrel"
+    return "tapered" if abs(taper - 1) > 0.1 else "straight"
 
-    Split axes: the handle's height on the body (0: as low as it fits, 1: as high) and its peg room, the
-    clearance (inner opening − the 17 mm peg) at the smallest per-trial scale, from PEG_MARGIN (just fits) to
-    PEG_ROOM_MAX. Everything else (types included) is drawn from its full range.
+
+def mug(rng: np.random.Generator, split: str = "train") -> Shape:
+    """A mug, its body squat, tall, barrel-shaped, tapered or straight, with a C-, D-, ear- or angular handle on
+    +x (its opening facing ±y) at any height, from just fitting the 17 mm peg to roomy.
+
+    Split axes: the body's aspect (height / rim diameter, 0.55 … 1.9) and taper (bottom / rim radius, 0.72 …
+    1.15). Everything else, the handle type, height and peg room (the clearance, opening − peg, at the smallest
+    per-trial scale: PEG_MARGIN … PEG_ROOM_MAX) included, is drawn from its full range in every split.
     """
     for _ in range(5000):
         a, b = _draw_axes("mug", split, rng)
-        profile, handle = _pick(rng, list(MUG_PROFILES)), _pick(rng, list(MUG_HANDLES))
-        (A0, A1), (T0, T1), (B0, B1) = MUG_PROFILES[profile]
+        handle = _pick(rng, list(MUG_HANDLES))
         r_top = 0.05
-        A, taper, bulge = rng.uniform(A0, A1), rng.uniform(T0, T1), rng.uniform(B0, B1)
+        A = MUG_ASPECT[0] + a * (MUG_ASPECT[1] - MUG_ASPECT[0])
+        taper = MUG_TAPER[0] + b * (MUG_TAPER[1] - MUG_TAPER[0])
+        bulge = rng.uniform(0.08, 0.16) if rng.uniform() < MUG_BARREL else rng.uniform(0.0, 0.03)
+        profile = _mug_profile(A, taper, bulge)
         H = 2 * A * r_top
         wall = r_top * rng.uniform(0.08, 0.14)
         rt = r_top * rng.uniform(0.10, 0.20)
         (w0, w1), (h0, h1) = MUG_HANDLES[handle]
         hq = rng.uniform(h0, h1)
+        hz, room_u = rng.uniform(0, 1, 2)
         slant = rng.uniform(0.15, 0.3)
         r_out = _mug_outer(r_top, H, taper, bulge)
         r_max = max(r_out(z) for z in np.linspace(0, H, 33))
-        room = PEG_MARGIN + b * (PEG_ROOM_MAX - PEG_MARGIN)
+        room = PEG_MARGIN + room_u * (PEG_ROOM_MAX - PEG_MARGIN)
         w = w0 * r_top
         for _ in range(30):  # w / diag(w) · MIN_SCALE = peg + room (diag grows slowly with w: a contraction)
             h = hq * w if handle == "ear" else hq * H
@@ -301,7 +310,7 @@ def mug(rng: np.random.Generator, split: str = "train") -> Shape:
         z_lo, z_hi = 0.06 * H + h / 2 + rt, 0.96 * H - h / 2 - rt
         if z_hi - z_lo < 0.06 * H:
             continue
-        zc = z_lo + a * (z_hi - z_lo)
+        zc = z_lo + hz * (z_hi - z_lo)
         zt, zb = zc + h / 2 + rt, zc - h / 2 - rt  # centre lines of the upper and lower bars
         band = np.linspace(zb - rt, zt + rt, 17)
         r_band = max(r_out(z) for z in band)
@@ -338,7 +347,7 @@ def mug(rng: np.random.Generator, split: str = "train") -> Shape:
         lo, hi = verts.min(0), verts.max(0)
         diag = float(np.linalg.norm(hi - lo))
         u_room = _u(w / diag * MIN_SCALE["mug"] - PEG_DIAMETER, PEG_MARGIN, PEG_ROOM_MAX)
-        if not in_split("mug", split, (a, u_room)):
+        if not 0.0 <= u_room <= 1.0:
             continue
         k = np.arange(0, 13, 3)
         pieces = (_shell_pieces(outer[k], inner[k]) + [_disc(min(r_out(0), r_out(base)) - wall, 0.0, base)]
@@ -351,10 +360,10 @@ def mug(rng: np.random.Generator, split: str = "train") -> Shape:
             "handle_normal": [0.0, 1.0, 0.0],  # axis through the opening
             "handle_far": [uf - rt, 0.0, z_seat],  # the opening's inner edge farthest from the body
             "family": {"profile": profile, "handle": handle},
-            "split_axes": {"handle_height": a, "peg_room": u_room},
+            "split_axes": {"aspect": a, "taper": b},
             "descriptors": {"aspect": A, "taper": taper, "bulge": bulge, "wall": wall / r_top, "tube": rt / r_top,
                             "opening_w": w / r_top, "opening_h": h_far / H, "handle_z": z_seat / H,
-                            "peg_room": w / diag * MIN_SCALE["mug"] - PEG_DIAMETER},
+                            "peg_room": w / diag * MIN_SCALE["mug"] - PEG_DIAMETER, "handle_height": hz},
         }
         return Shape(verts, faces, pieces, geometry)
     raise RuntimeError(f"no {split} mug parameters found")  # pragma: no cover
