@@ -9,8 +9,11 @@ from trimesh.collision import CollisionManager
 
 from taxpose_cli.errors import TaxposeError
 from taxpose_ndf import objects
-from taxpose_ndf.objects import SPLITS, ObjectLibrary, instance_ids, make_instance, write_library
-from taxpose_ndf.shapes import GRIPPER_OPENING, MAX_SCALE, MIN_SCALE, PEG_DIAMETER
+from taxpose_ndf.objects import (FAMILY_VERSION, SPLITS, VAL_SPLITS, ObjectLibrary, instance_ids, make_instance,
+                                 neighbour_report, split_of, write_library)
+from taxpose_ndf.shapes import (BOTTLE_SHOULDERS, CORNER, CORNERS, GRIPPER_OPENING, MAX_SCALE, MIN_SCALE,
+                                MUG_HANDLES, MUG_PROFILES, PEG_DIAMETER, PEG_MARGIN, SPLIT_AXES, SPLIT_NAMES, TEST_GAP,
+                                VAL_GAP, in_split)
 
 
 @pytest.fixture(autouse=True)
@@ -20,7 +23,16 @@ def _objects_cache(tmp_path_factory, monkeypatch):
 
 def _all(category):
     n_train, n_test = SPLITS[category]
-    return range(n_train + n_test)
+    return range(n_train + n_test + VAL_SPLITS[category])
+
+
+_GEOMETRY: dict = {}
+
+
+def _geometry(category, i):
+    if (category, i) not in _GEOMETRY:
+        _GEOMETRY[category, i] = make_instance(category, i)[3]
+    return _GEOMETRY[category, i]
 
 
 @pytest.mark.parametrize("category", ["mug", "bowl", "bottle"])
@@ -46,18 +58,30 @@ def _probe_transform(centre, normal):
 
 
 def test_a_peg_sized_probe_passes_through_every_mug_handle():
+    """The opening is in normalised units, so in metres it is the trial's scale times it: the smallest scale a
+    trial draws is the tightest case (any larger scale only widens it). There, a 17 mm peg through the seat
+    clears every handle, and some handles only just: less than 2 mm of room in all."""
     probe = trimesh.creation.cylinder(radius=PEG_DIAMETER / 2, height=0.3)
+    s = MIN_SCALE["mug"]
+    rooms, seen = [], set()
     for i in _all("mug"):
         v, f, _, g = make_instance("mug", i)
-        s = MIN_SCALE["mug"]  # the tightest case: the smallest scale a trial draws
         manager = CollisionManager()
         manager.add_object("mug", trimesh.Trimesh(v * s, f))
         centre, normal = np.array(g["handle_centre"]) * s, np.array(g["handle_normal"])
-        assert manager.min_distance_single(probe, transform=_probe_transform(centre, normal)) > 0.0015, i
+        clearance = manager.min_distance_single(probe, transform=_probe_transform(centre, normal))
+        room = g["handle_opening"][0] * s - PEG_DIAMETER  # the opening's width at this scale, less the peg
+        assert room >= PEG_MARGIN - 1e-9 and clearance >= 0.4 * PEG_MARGIN, (i, room, clearance)
+        assert clearance <= room / 2 + 0.001, (i, room, clearance)  # the seat is as wide as the opening says
+        rooms.append(room)
+        seen.add(g["family"]["handle"])
         # ...and the handle surrounds it: shifted outwards, up or down by the opening's size it hits the tube
         w, h = np.array(g["handle_opening"]) * s
         for shift in ([w, 0, 0], [0, 0, h / 2 + 0.004], [0, 0, -h / 2 - 0.004]):
             assert manager.in_collision_single(probe, transform=_probe_transform(centre + shift, normal)), (i, shift)
+    assert seen == set(MUG_HANDLES)
+    assert min(rooms) < 0.002 and max(rooms) > 0.008  # from just fitting to roomy
+    assert sum(r < 0.003 for r in rooms) >= 5
 
 
 def test_the_pybullet_collision_pieces_keep_the_handle_open():
@@ -98,23 +122,92 @@ def _rot_z_to(n):
 
 
 def test_bottles_fit_the_gripper_at_the_largest_scale():
-    for i in list(_all("bottle"))[::3]:
-        g = make_instance("bottle", i)[3]
+    widest = 0.0
+    for i in _all("bottle"):
+        g = _geometry("bottle", i)
         assert 2 * g["body_radius"] * MAX_SCALE["bottle"] < 0.95 * GRIPPER_OPENING, i
+        widest = max(widest, 2 * g["body_radius"] * MAX_SCALE["bottle"])
+    assert widest > 0.85 * GRIPPER_OPENING  # the widest bottles are as wide as the gripper allows
 
 
 @pytest.mark.parametrize("category", ["mug", "bowl", "bottle"])
-def test_train_and_test_instances_are_disjoint_and_large_enough(category):
-    train, test = set(instance_ids(category, "train")), set(instance_ids(category, "test"))
-    assert not train & test
-    assert (len(train), len(test)) >= SPLITS[category]
-    assert SPLITS[category] == {"mug": (102, 12), "bowl": (156, 18), "bottle": (316, 36)}[category]
+def test_the_splits_are_disjoint_regions_of_the_family(category):
+    ids = {s: instance_ids(category, s) for s in SPLIT_NAMES}
+    n_train, n_test = SPLITS[category]
+    assert {s: len(v) for s, v in ids.items()} == {"train": n_train, "val": VAL_SPLITS[category], "test": n_test}
+    assert {"mug": (102, 12), "bowl": (156, 18), "bottle": (316, 36)}[category] == (n_train, n_test)
+    everything = [i for v in ids.values() for i in v]
+    assert len(set(everything)) == len(everything)  # no id in two splits
+    axes = {s: np.array([[_geometry(category, int(i[-4:]))["split_axes"][a] for a in SPLIT_AXES[category]]
+                         for i in v]) for s, v in ids.items()}
+    for s, points in axes.items():
+        for i, u in zip(ids[s], points):
+            assert split_of(category, int(i[-4:])) == s
+            assert [t for t in SPLIT_NAMES if in_split(category, t, u)] == [s], (i, u)  # in its region alone
+    # the test (val) region is a corner of the split axes, the training instances at least TEST_GAP (VAL_GAP) away
+    for s, gap in (("test", TEST_GAP), ("val", VAL_GAP)):
+        corner = np.array(CORNERS[category][s])
+        end = (corner > 0).astype(float)  # the corner's vertex
+        assert np.all(np.abs(axes[s] - end) <= CORNER)
+        nearest = np.linalg.norm(axes[s][:, None] - axes["train"][None], axis=2).min(1)
+        assert nearest.min() >= gap - 1e-9, (s, nearest.min())
+        # no training instance has both axes beyond (CORNER + gap) from the corner's ends
+        assert not np.any(np.all(np.abs(axes["train"] - end) < CORNER + gap, axis=1))
+
+
+def test_the_split_axes_are_the_shapes_numbers():
+    """The held-out region is a region of the shapes themselves: a test mug is taller and narrower at the
+    bottom than any training mug that is either; a test bowl deeper and straighter-walled; a test bottle
+    wider with a wider mouth."""
+    d = {c: {s: [_geometry(c, int(i[-4:]))["descriptors"] for i in instance_ids(c, s)] for s in SPLIT_NAMES}
+         for c in ("mug", "bowl", "bottle")}
+    mug_test = d["mug"]["test"]
+    assert min(x["aspect"] for x in mug_test) > 1.6 and max(x["taper"] for x in mug_test) < 0.81
+    assert not [x for x in d["mug"]["train"] if x["aspect"] > 1.45 and x["taper"] < 0.87]
+    assert max(x["aspect"] for x in d["mug"]["val"]) < 0.83 and max(x["taper"] for x in d["mug"]["val"]) < 0.81
+    assert min(x["depth"] for x in d["bowl"]["test"]) > 0.76 and min(x["squareness"] for x in d["bowl"]["test"]) > 3.4
+    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.68 and x["squareness"] > 3.06]
+    assert max(x["depth"] for x in d["bowl"]["val"]) < 0.39
+    assert max(x["slenderness"] for x in d["bottle"]["test"]) < 5.4 and min(x["mouth"] for x in d["bottle"]["test"]) > 0.68
+    assert not [x for x in d["bottle"]["train"] if x["slenderness"] < 5.85 and x["mouth"] > 0.61]
+
+
+def test_every_family_type_appears_in_training():
+    families = {c: [_geometry(c, int(i[-4:]))["family"] for i in instance_ids(c, "train")]
+                for c in ("mug", "bowl", "bottle")}
+    assert {f["profile"] for f in families["mug"]} == set(MUG_PROFILES)
+    assert {f["handle"] for f in families["mug"]} == set(MUG_HANDLES)
+    assert {f["profile"] for f in families["bowl"]} == {"flared", "rounded", "straight"}
+    assert {f["depth"] for f in families["bowl"]} == {"plate", "bowl", "basin"}
+    assert {f["shoulder"] for f in families["bottle"]} == set(BOTTLE_SHOULDERS)
+    assert {f["body"] for f in families["bottle"]} == {"cylindrical", "bellied"}
+
+
+@pytest.mark.parametrize("category", ["mug", "bowl", "bottle"])
+def test_the_convex_pieces_cover_the_shape_and_stay_near_it(category):
+    from scipy.spatial import ConvexHull, cKDTree
+
+    step = {"mug": 5, "bowl": 9, "bottle": 19}[category]
+    for i in list(_all(category))[::step]:
+        v, f, pieces, _ = make_instance(category, i)
+        mesh = trimesh.Trimesh(v, f, process=False)
+        surface, _ = trimesh.sample.sample_surface(mesh, 3000, seed=i)
+        hulls = [ConvexHull(p).equations for p in pieces]
+        # every surface point is inside some piece, or within 5 mm of one at the largest scale (0.015 units):
+        # the pieces' flat chords between the sampled profile points
+        outside = np.min([np.max(surface @ eq[:, :3].T + eq[:, 3], axis=1) for eq in hulls], axis=0)
+        assert np.quantile(outside, 0.99) < 0.006 and outside.max() < 0.015, (category, i, outside.max())
+        dense, _ = trimesh.sample.sample_surface(mesh, 30000, seed=i + 1)
+        far = cKDTree(dense).query(np.concatenate(pieces))[0]
+        assert far.max() < 0.02, (category, i, far.max())  # no piece sticks out of the shape
 
 
 def test_the_loader_reads_what_the_generator_wrote(tmp_path):
-    root = write_library(tmp_path / "mugs", "mug", splits=("test",))
+    root = write_library(tmp_path / "mugs", "mug", splits=("test", "val"))
     lib = ObjectLibrary("mug", root)
-    assert lib.ids("test") == instance_ids("mug", "test")
+    assert lib.ids("test") == instance_ids("mug", "test") and lib.ids("val") == instance_ids("mug", "val")
+    with pytest.raises(TaxposeError, match="no train objects"):
+        lib.ids("train")
     first = lib.ids("test")[0]
     assert (root / first / "models" / "model_normalized.obj").exists()
     asset = lib.get(first)
@@ -173,3 +266,18 @@ def test_ndf_categories_pretrain_through_the_cli(tmp_path):
     result = CliRunner().invoke(app, args + [a for s in settings for a in ("--set", s)])
     assert result.exit_code == 0, result.output
     assert torch.load(tmp_path / "mug.pt", weights_only=True)["category"] == "mug"
+
+
+def test_test_is_farther_from_training_than_val_and_val_than_train():
+    """Nearest-training-neighbour distances (for a training instance: the nearest other one), per split."""
+    report = neighbour_report("mug")
+    mean = {s: {k: v["mean"] for k, v in r["summary"].items()} for s, r in report["splits"].items()}
+    assert report["version"] == FAMILY_VERSION == "ndf-families-v2"
+    for k in ("axes", "chamfer"):
+        assert mean["test"][k] > mean["val"][k] > mean["train"][k], (k, mean)
+    assert mean["test"]["axes"] > 3 * mean["train"]["axes"]
+    assert [r["id"] for r in report["splits"]["val"]["instances"]] == instance_ids("mug", "val")
+    for s in ("bowl", "bottle"):  # the split axes alone (the Chamfer distances take a minute for the bottles)
+        r = neighbour_report(s, chamfer=False)["splits"]
+        assert r["test"]["summary"]["axes"]["mean"] > r["val"]["summary"]["axes"]["mean"] > \
+            r["train"]["summary"]["axes"]["mean"]

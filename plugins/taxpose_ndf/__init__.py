@@ -2,7 +2,8 @@
 
 Tasks ``ndf.<object>_grasp`` (action: the Panda's gripper, anchor: the object) and ``ndf.<object>_place``
 (action: the object, anchor: the rack for a mug, the slab for a bowl or bottle). Hooks: ``generate``
-(``taxpose data generate ndf``) and ``eval`` (``taxpose eval ndf``). The benchmark's facts are in
+(``taxpose data generate ndf``), ``eval`` (``taxpose eval ndf``) and ``objects`` (``taxpose data objects ndf``:
+the object families and each split's distance from training). The benchmark's facts are in
 ``../shared/notes/ndf-protocol.md``; modules: shapes/objects (procedural meshes, ShapeNet layout), scene and
 robot (PyBullet), checks (grasp and place tests), demos/generate (datasets), execute (the executed place:
 planned carry and release), evaluate (the benchmark).
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 from taxpose_cli.plugins import Task, TaskPlugin
 from taxpose_ndf.categories import categories
-from taxpose_ndf.commands import evaluate, generate
+from taxpose_ndf.commands import evaluate, generate, objects
 
 __version__ = "0.1.0"
 OBJECTS = ("mug", "bowl", "bottle")
@@ -75,5 +76,5 @@ plugin = TaskPlugin(
     description="NDF benchmark (PyBullet): mug hanging, bowl and bottle placing, with grasps; procedural objects",
     tasks=_tasks(),
     categories=categories(),
-    hooks={"generate": generate, "eval": evaluate},
+    hooks={"generate": generate, "eval": evaluate, "objects": objects},
 )

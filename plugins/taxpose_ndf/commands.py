@@ -15,7 +15,8 @@ def generate(
     phase: str = typer.Option(..., "--phase", help="grasp (gripper around the object) or place (on the rack/slab)."),
     n: int = typer.Option(10, "-n", "--num-demos", help="Demos in the whole dataset (all shards)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="HDF5 file [data/ndf/<object>_<phase>.h5]."),
-    split: str = typer.Option("train", "--split", help="Object instances: train or test (disjoint)."),
+    split: str = typer.Option("train", "--split", help="Object instances: train, val or test (disjoint regions "
+                              "of the object families: `taxpose data objects ndf`)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed; each demo stores its own seed."),
     workers: int = typer.Option(1, "--workers", help="Worker processes (results do not depend on it)."),
     shard: str = typer.Option("0/1", "--shard", help="I/N: make only demos i with i % N == I."),
@@ -60,7 +61,9 @@ def generate(
 def evaluate(
     object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
     pose: str = typer.Option("upright", "--pose", help="upright (on the table) or arbitrary (held mid-air)."),
-    trials: int = typer.Option(100, "--trials", help="Trials (each a random test instance)."),
+    trials: int = typer.Option(100, "--trials", help="Trials (each a random instance of --split)."),
+    split: str = typer.Option("test", "--split", help="The instances the trials draw from: test (the benchmark) "
+                              "or val (for choosing recipes, step counts and checkpoints; never test)."),
     seed: int = typer.Option(0, "--seed", help="Seed; trial i is the same for the same seed."),
     grasp_model: Optional[Path] = typer.Option(None, "--grasp-model", help="[data/models/ndf_<object>_grasp.pt]"),
     place_model: Optional[Path] = typer.Option(None, "--place-model", help="[data/models/ndf_<object>_place.pt]"),
@@ -105,12 +108,15 @@ def evaluate(
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
     if hold not in ("constraint", "friction"):
         raise TaxposeError("--hold", f"{hold!r}; expected constraint or friction")
-    ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
+    if split not in ("test", "val"):
+        raise TaxposeError("--split", f"{split!r}; expected test or val")
+    ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
     grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
     place_model = place_model or shipped_model(f"ndf.{object}_place")
     info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed).model_info
             for k, path in (("grasp", grasp_model), ("place", place_model))}
-    settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),
+    settings = {"object": object, "pose": pose, "split": split, "trials": trials, "seed": seed,
+                "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
                 "device": device, "precision": precision, "executed": executed, "hold": hold, "model_info": info}
@@ -149,3 +155,36 @@ def _table(console, r: dict) -> None:
     extra = f" (executed place {r['executed']['seconds_mean']:.1f} s of it)" if mp else ""
     t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s{extra}")
     console.print(t)
+
+
+def objects(
+    object: Optional[list[str]] = typer.Option(None, "--object", help="mug, bowl or bottle (repeatable) [all]."),
+    as_json: Optional[Path] = typer.Option(None, "--json", help="Also write the reports (a list) as JSON here."),
+    chamfer: bool = typer.Option(True, "--chamfer/--no-chamfer", help="The shape (Chamfer) distance: ~1 min for "
+                                                                     "the bottles."),
+    instances: bool = typer.Option(True, "--instances/--summary", help="List the val and test instances."),
+):
+    """The procedural object families (ndf-families-v2) and how far each split is from training.
+
+    Per split, each instance's distance to its nearest training instance (a training instance: to the nearest
+    other one): in the two split axes the regions are cut from, in the normalised parameter space, and the
+    Chamfer distance between the normalised surfaces. Test is farther than val, val than train. Example:
+      taxpose data objects ndf --object mug --json results/ndf_objects.json
+    """
+    import json
+
+    from taxpose_ndf.objects import CATEGORIES, neighbour_report, print_report
+
+    reports = []
+    for c in object or CATEGORIES:
+        if c not in CATEGORIES:
+            from taxpose_cli.errors import TaxposeError
+
+            raise TaxposeError("--object", f"unknown object {c!r} (known: {', '.join(CATEGORIES)})")
+        reports.append(neighbour_report(c, chamfer=chamfer))
+        print_report(reports[-1], instances=instances)
+    if as_json:
+        from taxpose_cli.errors import atomic_write
+
+        with atomic_write(as_json) as tmp:
+            tmp.write_text(json.dumps(reports, indent=1) + "\n")

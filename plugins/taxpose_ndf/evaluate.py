@@ -94,7 +94,7 @@ def oracle_poses(rec: dict, T_obj: np.ndarray, H0: np.ndarray) -> tuple[np.ndarr
 def draw_trial(index: int):
     """The trial's scene, drawn until the object's cloud has enough points: (rng, record, clouds, hold)."""
     s, scene, library = _state["settings"], _state["scene"], _state["library"]
-    ids = library.ids("test")
+    ids = library.ids(s.get("split", "test"))
     for attempt in range(MAX_REDRAWS):
         rng = np.random.default_rng([s["seed"], index, attempt])
         instance = ids[rng.integers(len(ids))]
@@ -184,7 +184,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
     c = settings["object"]
     out = {
         "task": f"ndf.{c}", "tasks": {"grasp": f"ndf.{c}_grasp", "place": f"ndf.{c}_place"}, "object": c,
-        "pose": settings["pose"], "trials": n, "seed": settings["seed"],
+        "pose": settings["pose"], "split": settings.get("split", "test"), "trials": n, "seed": settings["seed"],
         "grasp": mean(g), "place": mean(pl), "overall": mean(g & pl),
         "lift": mean(lift), "overall_lift": mean(lift & pl),
         "place_strict": mean(strict), "overall_strict": mean(g & strict),

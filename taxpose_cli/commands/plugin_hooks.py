@@ -1,7 +1,7 @@
 """Commands that task plugins supply: `taxpose data generate <plugin>` and `taxpose eval <plugin>`.
 
 A plugin offers a command by naming a Typer-style function in ``TaskPlugin.hooks`` under
-``"generate"`` or ``"eval"``. These groups list their subcommands lazily from the installed
+``"generate"``, ``"objects"`` (under ``taxpose data``) or ``"eval"``. These groups list their subcommands lazily from the installed
 plugins, and a group with no plugin behind it does not appear at all.
 """
 
@@ -13,6 +13,7 @@ from typer.core import TyperGroup
 HOOK_HELP = {
     "generate": "Generate a task's HDF5 dataset (demos or test pairs).",
     "eval": "Evaluate models on a task's benchmark.",
+    "objects": "Describe a task's object instances and their splits.",
 }
 
 
@@ -56,4 +57,4 @@ class HookAwareGroup(TyperGroup):
 
 
 class DataGroup(HookAwareGroup):
-    hooks = ("generate",)
+    hooks = ("generate", "objects")
