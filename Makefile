@@ -55,8 +55,8 @@ predict: $(POSE)
 $(POSE): $(ACTION) $(ANCHOR) $(MODEL)
 	taxpose predict $(ACTION) $(ANCHOR) -m $(MODEL) -o $(POSE)
 
-# NDF (Table 8 and Table 7): per object and phase 10 training demos, 8 validation demos on the unseen test
-# instances; SE(3)-invariant embeddings pretrained per category (App. E.2: an object on its training
+# NDF (Table 8 and Table 7): per object and phase 10 training demos, 8 validation demos on the validation
+# instances (their own region of the object families, disjoint from the test instances: `taxpose data objects ndf`); SE(3)-invariant embeddings pretrained per category (App. E.2: an object on its training
 # instances, rack, slab and gripper on the test-time instance); a model per phase from them at the budget
 # settings below (512 points per object; mug 3000 steps: ~70 min each on 2 cores, two at once; bowl and
 # bottle NDF_STEPS_<object>), the shipped float16 mug copies, 100-trial evaluations upright and arbitrary;
@@ -88,7 +88,7 @@ ANCHOR_mug = rack
 ANCHOR_bowl = slab
 ANCHOR_bottle = slab
 data/ndf/%_val.h5:
-	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) --split test -n 8 --seed 1 -o $@
+	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) --split val -n 8 --seed 1 -o $@
 data/ndf/%.h5:
 	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) -n 10 --seed 0 -o $@
 data/emb/mug.pt:

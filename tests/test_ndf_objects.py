@@ -156,18 +156,19 @@ def test_the_splits_are_disjoint_regions_of_the_family(category):
 
 
 def test_the_split_axes_are_the_shapes_numbers():
-    """The held-out region is a region of the shapes themselves: a test mug is taller and narrower at the
-    bottom than any training mug that is either; a test bowl deeper and straighter-walled; a test bottle
-    wider with a wider mouth."""
+    """The held-out regions are regions of the shapes themselves: a test mug is taller and narrower at the
+    bottom than any training mug that is both (val: squatter); a test bowl deeper and more flared (val: deeper
+    and straighter-walled); a test bottle wider with a wider mouth (val: wider with a narrower neck)."""
     d = {c: {s: [_geometry(c, int(i[-4:]))["descriptors"] for i in instance_ids(c, s)] for s in SPLIT_NAMES}
          for c in ("mug", "bowl", "bottle")}
     mug_test = d["mug"]["test"]
     assert min(x["aspect"] for x in mug_test) > 1.6 and max(x["taper"] for x in mug_test) < 0.81
     assert not [x for x in d["mug"]["train"] if x["aspect"] > 1.45 and x["taper"] < 0.87]
     assert max(x["aspect"] for x in d["mug"]["val"]) < 0.83 and max(x["taper"] for x in d["mug"]["val"]) < 0.81
-    assert min(x["depth"] for x in d["bowl"]["test"]) > 0.76 and min(x["squareness"] for x in d["bowl"]["test"]) > 3.4
-    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.68 and x["squareness"] > 3.06]
-    assert max(x["depth"] for x in d["bowl"]["val"]) < 0.39
+    assert min(x["depth"] for x in d["bowl"]["test"]) > 0.76 and max(x["squareness"] for x in d["bowl"]["test"]) < 1.85
+    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.68 and x["squareness"] < 2.24]
+    assert min(x["depth"] for x in d["bowl"]["val"]) > 0.76 and min(x["squareness"] for x in d["bowl"]["val"]) > 3.4
+    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.74 and x["squareness"] > 3.33]
     assert max(x["slenderness"] for x in d["bottle"]["test"]) < 5.4 and min(x["mouth"] for x in d["bottle"]["test"]) > 0.68
     assert not [x for x in d["bottle"]["train"] if x["slenderness"] < 5.85 and x["mouth"] > 0.61]
 
@@ -281,3 +282,35 @@ def test_test_is_farther_from_training_than_val_and_val_than_train():
         r = neighbour_report(s, chamfer=False)["splits"]
         assert r["test"]["summary"]["axes"]["mean"] > r["val"]["summary"]["axes"]["mean"] > \
             r["train"]["summary"]["axes"]["mean"]
+
+
+def test_generate_and_eval_take_the_val_split(tmp_path):
+    """`--split val` draws from the validation instances in both hooks; the dataset names the family version
+    and results.json the split; a split the evaluation must not use is refused."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from conftest import untrained_checkpoint
+    from taxpose_cli.cli import app
+    from taxpose_cli.dataset import Dataset
+
+    small = ["--width", "320", "--height", "240"]
+    data = tmp_path / "mug_place_val.h5"
+    result = CliRunner().invoke(app, ["data", "generate", "ndf", "--object", "mug", "--phase", "place", "-n", "1",
+                                      "--split", "val", "-o", str(data), *small])
+    assert result.exit_code == 0, result.output
+    ds = Dataset(data)
+    assert ds.info.generator["objects"] == FAMILY_VERSION and ds.info.generator["split"] == "val"
+    assert ds[0].action_id in instance_ids("mug", "val")
+    tiny = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
+    models = [untrained_checkpoint(tmp_path / f"{p}.pt", f"ndf.mug_{p}", overrides=tiny) for p in ("grasp", "place")]
+    out = tmp_path / "r.json"
+    args = ["eval", "ndf", "--object", "mug", "--trials", "1", "--grasp-model", str(models[0]), "--place-model",
+            str(models[1]), "-o", str(out), "--no-executed", "--device", "cpu", "--precision", "fp32", *small]
+    result = CliRunner().invoke(app, args + ["--split", "val"])
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    assert r["split"] == "val" and r["per_trial"][0]["instance"] in instance_ids("mug", "val")
+    result = CliRunner().invoke(app, args + ["--split", "train", "-o", str(tmp_path / "no.json")])
+    assert result.exit_code == 2 and "--split" in result.output and not (tmp_path / "no.json").exists()

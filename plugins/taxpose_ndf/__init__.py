@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from taxpose_cli.plugins import Task, TaskPlugin
 from taxpose_ndf.categories import categories
-from taxpose_ndf.commands import evaluate, generate, objects
+from taxpose_ndf.commands import evaluate, generate, objects_info
 
 __version__ = "0.1.0"
 OBJECTS = ("mug", "bowl", "bottle")
@@ -76,5 +76,5 @@ plugin = TaskPlugin(
     description="NDF benchmark (PyBullet): mug hanging, bowl and bottle placing, with grasps; procedural objects",
     tasks=_tasks(),
     categories=categories(),
-    hooks={"generate": generate, "eval": evaluate, "objects": objects},
+    hooks={"generate": generate, "eval": evaluate, "objects": objects_info},
 )

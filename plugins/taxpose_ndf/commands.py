@@ -157,7 +157,7 @@ def _table(console, r: dict) -> None:
     console.print(t)
 
 
-def objects(
+def objects_info(
     object: Optional[list[str]] = typer.Option(None, "--object", help="mug, bowl or bottle (repeatable) [all]."),
     as_json: Optional[Path] = typer.Option(None, "--json", help="Also write the reports (a list) as JSON here."),
     chamfer: bool = typer.Option(True, "--chamfer/--no-chamfer", help="The shape (Chamfer) distance: ~1 min for "

@@ -196,7 +196,7 @@ SPLIT_NAMES = ("train", "val", "test")
 SPLIT_AXES = {"mug": ("aspect", "taper"), "bowl": ("depth", "squareness"), "bottle": ("width", "mouth")}
 CORNERS = {  # +1: the axis's high end, -1: its low end
     "mug": {"test": (1, -1), "val": (-1, -1)},  # tall / squat bodies with narrow bottoms
-    "bowl": {"test": (1, 1), "val": (-1, 1)},  # deep straight-walled basins / shallow straight-walled dishes
+    "bowl": {"test": (1, -1), "val": (1, 1)},  # deep basins, flared (conical) / straight-walled
     "bottle": {"test": (1, 1), "val": (1, -1)},  # wide bodies with wide mouths (jars) / with narrow necks (flasks)
 }
 CORNER, TEST_GAP, VAL_GAP = 0.2, 0.15, 0.05
@@ -404,6 +404,7 @@ def bowl(rng: np.random.Generator, split: str = "train") -> Shape:
     family = {"profile": "flared" if n < 1.9 else "rounded" if n < 2.8 else "straight",
               "depth": "plate" if d < 0.42 else "bowl" if d < 0.68 else "basin"}
     geometry = {"height": H, "rim_outer_radius": R, "rim_inner_radius": R - t_rim, "wall": t, "foot_radius": rf,
+                "inner_depth": H - fh - t,  # the rim's top above the floor inside (a plate's is small)
                 "family": family, "split_axes": {"depth": a, "squareness": b},
                 "descriptors": {"depth": d, "squareness": n, "foot": rf / R, "wall": t / R,
                                 "foot_height": fh / H}}
