@@ -107,8 +107,8 @@ def grasp_target(asset, geometry: dict, scale: float, T_obj: np.ndarray) -> np.n
         radial /= np.linalg.norm(radial)
         r_mid = (geometry["rim_outer_radius"] + geometry["rim_inner_radius"]) / 2
         depth = 0.012 if asset.category == "mug" else 0.010
-        if "inner_depth" in geometry:  # a shallow plate: the inner finger stays above its floor
-            depth = min(depth, 0.6 * s * geometry["inner_depth"])
+        if "inner_depth" in geometry:  # a shallow plate: the fingertips (~1 cm below) stay above its floor
+            depth = min(depth, s * geometry["inner_depth"] - 0.011)
         p_obj = s * (axis + r_mid * radial + [0, 0, geometry["top_z"]]) - [0, 0, depth]
         z = -np.array([0, 0, 1.0])
         R = R_o @ np.stack([np.cross(radial, z), radial, z], 1)

@@ -312,6 +312,13 @@ def neighbour_report(category: str, splits=SPLIT_NAMES, chamfer: bool = True, po
     if chamfer:
         surf = {i: _surface(category, k, DENSE) for i, k in index.items()}
         trees = {i: cKDTree(surf[i]) for i in surf}
+        q = slice(None, None, DENSE // points)  # query points: a subset of each dense sample
+        cache: dict = {}
+
+        def one_way(i, j):  # mean distance from i's query points to j's dense sample
+            if (i, j) not in cache:
+                cache[i, j] = float(trees[j].query(surf[i][q])[0].mean())
+            return cache[i, j]
     out = {"category": category, "version": FAMILY_VERSION, "split_axes": list(SPLIT_AXES[category]),
            "points": points if chamfer else None, "splits": {}}
     for split in [s for s in splits if s in ids]:
@@ -323,9 +330,7 @@ def neighbour_report(category: str, splits=SPLIT_NAMES, chamfer: bool = True, po
             row = {"id": i, "family": geo[i]["family"], "split_axes": geo[i]["split_axes"],
                    "axes": float(da.min()), "params": float(dp.min()), "params_nearest": train[others[dp.argmin()]]}
             if chamfer:
-                q = slice(None, None, DENSE // points)  # query points: a subset of each dense sample
-                dc = np.array([(trees[train[k]].query(surf[i][q])[0].mean()
-                                + trees[i].query(surf[train[k]][q])[0].mean()) / 2 for k in others])
+                dc = np.array([(one_way(i, train[k]) + one_way(train[k], i)) / 2 for k in others])
                 row.update(chamfer=float(dc.min()), chamfer_nearest=train[others[dc.argmin()]])
             rows.append(row)
         keys = ("axes", "params") + (("chamfer",) if chamfer else ())

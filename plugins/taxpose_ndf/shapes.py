@@ -251,7 +251,7 @@ DESCRIPTORS = {
     "mug": {"aspect": (0.55, 1.9), "taper": (0.72, 1.15), "bulge": (0.0, 0.16), "wall": (0.08, 0.14),
             "tube": (0.10, 0.20), "opening_w": (0.28, 0.90), "opening_h": (0.28, 0.8), "handle_z": (0.3, 0.8),
             "peg_room": (PEG_MARGIN, PEG_ROOM_MAX), "handle_height": (0.0, 1.0)},
-    "bowl": {"depth": (0.25, 0.9), "squareness": (1.3, 4.0), "foot": (0.3, 0.55), "wall": (0.045, 0.075),
+    "bowl": {"depth": (0.42, 1.0), "squareness": (1.3, 4.0), "foot": (0.3, 0.55), "wall": (0.045, 0.075),
              "foot_height": (0.06, 0.14)},
     "bottle": {"slenderness": (4.7, 8.0), "mouth": (0.25, 0.8), "neck": (0.06, 0.28), "shoulder": (0.025, 0.38),
                "belly": (0.0, 0.08)},
@@ -376,20 +376,33 @@ def _superellipse(x0, z0, x1, z1, n, k=13):
     return np.stack([x0 + (x1 - x0) * np.sin(t) ** (2 / n), z0 + (z1 - z0) * (1 - np.cos(t) ** (2 / n))], 1)
 
 
+BOWL_DEPTH, BOWL_SQUARENESS = (0.42, 1.0), (1.3, 4.0)
+# the rim's top above the floor inside, at the smallest scale: the rim grasp's fingertips reach ~1 cm below the
+# grasp point, so a shallower plate cannot be taken by its rim from above
+BOWL_MIN_INNER_DEPTH = 0.015
+
+
 def bowl(rng: np.random.Generator, split: str = "train") -> Shape:
     """A bowl on a foot ring, from shallow plates to deep basins, flared (conical) to straight-walled.
 
-    Split axes: depth (rim height / rim radius, 0.25 a plate … 0.9 a basin) and squareness (the wall's
-    superellipse exponent, 1.3 flared … 4 straight-walled).
+    Split axes: depth (rim height / rim radius, 0.42 a shallow plate … 1.0 a deep basin) and squareness (the
+    wall's superellipse exponent, 1.3 flared … 4 straight-walled). The shallowest plates leave BOWL_MIN_INNER_DEPTH
+    above their floor at the smallest scale (rejection-sampled), so the fingers of a rim grasp fit.
     """
-    a, b = _draw_axes("bowl", split, rng)
-    R = 0.1
-    d = 0.25 + a * (0.9 - 0.25)
-    n = 1.3 + b * (4.0 - 1.3)
-    H = d * R
-    t = R * rng.uniform(0.045, 0.075)
-    rf = R * rng.uniform(0.3, 0.55)  # foot ring outer radius
-    fh = max(H * rng.uniform(0.06, 0.14), 0.015 * R)  # foot ring height
+    for _ in range(1000):
+        a, b = _draw_axes("bowl", split, rng)
+        R = 0.1
+        d = BOWL_DEPTH[0] + a * (BOWL_DEPTH[1] - BOWL_DEPTH[0])
+        n = BOWL_SQUARENESS[0] + b * (BOWL_SQUARENESS[1] - BOWL_SQUARENESS[0])
+        H = d * R
+        t = R * rng.uniform(0.045, 0.075)
+        rf = R * rng.uniform(0.3, 0.55)  # foot ring outer radius
+        fh = max(H * rng.uniform(0.06, 0.14), 0.015 * R)  # foot ring height
+        diag = np.sqrt(8 * R ** 2 + H ** 2)
+        if (H - fh - t) / diag * MIN_SCALE["bowl"] >= BOWL_MIN_INNER_DEPTH:
+            break
+    else:  # pragma: no cover
+        raise RuntimeError(f"no {split} bowl parameters leave the fingers room")
     ft = 1.2 * t  # foot ring thickness
     outer = _superellipse(rf, fh, R, H, n)
     slope = np.arctan2(*(outer[-1] - outer[-2])[::-1])  # the rim's wall angle from horizontal
@@ -402,7 +415,7 @@ def bowl(rng: np.random.Generator, split: str = "train") -> Shape:
     pieces.append(_disc(rf - t + 1e-4, fh, fh + t))
     pieces += _shell_pieces(np.array([[rf, 0.0], [rf, fh]]), np.array([[rf - ft, 0.0], [rf - ft, fh]]), 16)
     family = {"profile": "flared" if n < 1.9 else "rounded" if n < 2.8 else "straight",
-              "depth": "plate" if d < 0.42 else "bowl" if d < 0.68 else "basin"}
+              "depth": "plate" if d < 0.55 else "bowl" if d < 0.8 else "basin"}
     geometry = {"height": H, "rim_outer_radius": R, "rim_inner_radius": R - t_rim, "wall": t, "foot_radius": rf,
                 "inner_depth": H - fh - t,  # the rim's top above the floor inside (a plate's is small)
                 "family": family, "split_axes": {"depth": a, "squareness": b},
