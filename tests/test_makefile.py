@@ -42,10 +42,13 @@ def test_reproduce_ndf_trains_and_evaluates_every_object_from_its_embeddings():
     for phase in ("place", "grasp"):  # Table 7: the scratch runs take no embedding
         assert "--pretrained" not in _one(lines, "taxpose train", f"-o runs/mug_{phase}_scratch ")
     assert len([x for x in lines if x.startswith("taxpose export")]) == 2  # only the mug models ship
-    # every demo set is made with the generator's defaults (grasp demos see the gripper parked)
+    # every demo set is made with the generator's defaults (grasp demos see the gripper parked); validation
+    # demos on the validation instances, never on the test ones
     for obj in ("mug", "bowl", "bottle"):
         for stem in (f"{obj}_grasp", f"{obj}_grasp_val", f"{obj}_place", f"{obj}_place_val"):
-            assert "--gripper-view" not in _one(lines, "taxpose data generate ndf", f"-o data/ndf/{stem}.h5")
+            line = _one(lines, "taxpose data generate ndf", f"-o data/ndf/{stem}.h5")
+            assert "--gripper-view" not in line and "--split test" not in line
+            assert ("--split val" in line) == stem.endswith("_val")
 
 
 def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_together():
