@@ -169,7 +169,8 @@ def test_the_split_axes_are_the_shapes_numbers():
     assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.80 and x["squareness"] < 2.24]
     assert min(x["depth"] for x in d["bowl"]["val"]) > 0.88 and min(x["squareness"] for x in d["bowl"]["val"]) > 3.4
     assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.86 and x["squareness"] > 3.33]
-    assert max(x["slenderness"] for x in d["bottle"]["test"]) < 5.4 and min(x["mouth"] for x in d["bottle"]["test"]) > 0.68
+    bottle_test = d["bottle"]["test"]
+    assert max(x["slenderness"] for x in bottle_test) < 5.4 and min(x["mouth"] for x in bottle_test) > 0.68
     assert not [x for x in d["bottle"]["train"] if x["slenderness"] < 5.85 and x["mouth"] > 0.61]
 
 

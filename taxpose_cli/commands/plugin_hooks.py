@@ -1,8 +1,8 @@
-"""Commands that task plugins supply: `taxpose data generate <plugin>` and `taxpose eval <plugin>`.
+"""Commands that task plugins supply: `taxpose data generate|objects <plugin>` and `taxpose eval <plugin>`.
 
-A plugin offers a command by naming a Typer-style function in ``TaskPlugin.hooks`` under
-``"generate"``, ``"objects"`` (under ``taxpose data``) or ``"eval"``. These groups list their subcommands lazily from the installed
-plugins, and a group with no plugin behind it does not appear at all.
+A plugin offers a command by naming a Typer-style function in ``TaskPlugin.hooks`` under ``"generate"``,
+``"objects"`` (both under ``taxpose data``) or ``"eval"``. These groups list their subcommands lazily from the
+installed plugins, and a group with no plugin behind it does not appear at all.
 """
 
 from __future__ import annotations
