@@ -163,15 +163,15 @@ def test_the_split_axes_are_the_shapes_numbers():
          for c in ("mug", "bowl", "bottle")}
     mug_test = d["mug"]["test"]
     assert min(x["aspect"] for x in mug_test) > 1.6 and max(x["taper"] for x in mug_test) < 0.81
-    assert not [x for x in d["mug"]["train"] if x["aspect"] > 1.45 and x["taper"] < 0.87]
+    assert not [x for x in d["mug"]["train"] if x["aspect"] > 1.30 and x["taper"] < 0.91]
     assert max(x["aspect"] for x in d["mug"]["val"]) < 0.83 and max(x["taper"] for x in d["mug"]["val"]) < 0.81
     assert min(x["depth"] for x in d["bowl"]["test"]) > 0.88 and max(x["squareness"] for x in d["bowl"]["test"]) < 1.85
-    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.80 and x["squareness"] < 2.24]
+    assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.74 and x["squareness"] < 2.51]
     assert min(x["depth"] for x in d["bowl"]["val"]) > 0.88 and min(x["squareness"] for x in d["bowl"]["val"]) > 3.4
     assert not [x for x in d["bowl"]["train"] if x["depth"] > 0.86 and x["squareness"] > 3.33]
     bottle_test = d["bottle"]["test"]
     assert max(x["slenderness"] for x in bottle_test) < 5.4 and min(x["mouth"] for x in bottle_test) > 0.68
-    assert not [x for x in d["bottle"]["train"] if x["slenderness"] < 5.85 and x["mouth"] > 0.61]
+    assert not [x for x in d["bottle"]["train"] if x["slenderness"] < 6.18 and x["mouth"] > 0.56]
 
 
 def test_every_family_type_appears_in_training():

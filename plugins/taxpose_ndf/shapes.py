@@ -199,7 +199,7 @@ CORNERS = {  # +1: the axis's high end, -1: its low end
     "bowl": {"test": (1, -1), "val": (1, 1)},  # deep basins, flared (conical) / straight-walled
     "bottle": {"test": (1, 1), "val": (1, -1)},  # wide bodies with wide mouths (jars) / with narrow necks (flasks)
 }
-CORNER, TEST_GAP, VAL_GAP = 0.2, 0.15, 0.05
+CORNER, TEST_GAP, VAL_GAP = 0.2, 0.25, 0.05
 
 
 def _in_corner(u, corner, t: float) -> bool:
