@@ -8,13 +8,16 @@ ANCHOR ?= anchor.ply
 POSE ?= pose.json
 SET ?=
 
-.PHONY: help install test demo bench train predict reproduce-ndf reproduce-partnet clean
+.PHONY: help install system-deps test check-fresh demo bench train predict reproduce-ndf reproduce-partnet clean
 
 help:
-	@echo "make install                         install taxpose (CPU torch 2.13.0) and test tools"
+	@echo "make install                         install taxpose (CPU torch 2.13.0), the Debian package libusb-1.0-0"
+	@echo "                                     (as root; otherwise it says what to run) and test tools"
 	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
 	@echo "                                     trials with the shipped models, a table and pictures"
-	@echo "make test                            run the test suite (~2 min on 2 cores)"
+	@echo "make test                            install, then run the test suite (~3 min on 2 cores)"
+	@echo "make check-fresh                     a clone, a fresh venv: make demo, predict on PLY/PCD/XYZ, a"
+	@echo "                                     2-step train, then the wheel in a second venv (~6 min)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
 	@echo "                                     (mug ~70 min each, bowl/bottle 30-70), 100-trial evals (~5 h on 2 cores)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
@@ -23,12 +26,20 @@ help:
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
 
-install:
+# system-deps first: as root with apt-get it installs the Debian package open3d needs (libusb-1.0-0);
+# otherwise one line names the package and the command, and nothing else runs (SYSTEM_DEPS=skip: go on).
+install: system-deps
 	$(PYTHON) -m pip install -q torch==2.13.0
 	$(PYTHON) -m pip install -q -e ".[test]"
 
-test:
+system-deps:
+	@sh scripts/system_deps.sh
+
+test: install
 	$(PYTHON) -m pytest -q
+
+check-fresh:
+	PYTHON=$(PYTHON) bash scripts/check_fresh.sh
 
 # The main job on a built-in default: a fresh mug-hanging set on unseen mugs (3 physics-checked demos),
 # then 5 trials of the NDF benchmark with the shipped grasp and place models: a Rich table,

@@ -17,6 +17,7 @@ A checkpoint is a plain dict of tensors and primitive values::
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 import pickle
 import warnings
@@ -35,9 +36,15 @@ TRAINING_STATE = ("optimizer", "sampler_states")
 
 
 def models_dir() -> Path:
-    """Where shipped models live: ``$TAXPOSE_MODELS``, else ``data/models/`` of this checkout."""
+    """Where shipped models live: ``$TAXPOSE_MODELS``, else the installed package ``taxpose_models``
+    (``data/models/`` of a checkout; in a wheel install, ``site-packages/taxpose_models/``)."""
     env = os.environ.get("TAXPOSE_MODELS")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "data" / "models"
+    if env:
+        return Path(env)
+    try:
+        return Path(str(importlib.resources.files("taxpose_models")))
+    except ModuleNotFoundError:  # not installed: a checkout run with PYTHONPATH alone
+        return Path(__file__).resolve().parents[1] / "data" / "models"
 
 
 def shipped_model(task: str) -> Path:

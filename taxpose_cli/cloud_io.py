@@ -2,7 +2,11 @@
 
 Every bad input raises :class:`TaxposeError` naming the file and the problem;
 writes are atomic (a temporary file beside the target, renamed onto it).
-open3d is imported lazily because it is slow to import.
+
+PLY and XYZ are read and written with numpy alone (:mod:`taxpose_cli.ply`), so the common formats
+work where open3d cannot load (its wheel needs the system's libusb); PCD goes through open3d, imported
+lazily because it is slow to import, and a failure to load it is a one-line error.
+``backend="open3d"`` reads PLY and XYZ through open3d instead (the tests compare the two).
 """
 
 from __future__ import annotations
@@ -13,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from taxpose_cli import ply
 from taxpose_cli.errors import TaxposeError, atomic_write
+from taxpose_cli.native import import_native
 from taxpose_cli.quiet import silenced
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".ply", ".pcd", ".xyz", ".npy", ".npz")
-_OPEN3D_FORMATS = (".ply", ".pcd", ".xyz")
+_OPEN3D_FORMATS = (".pcd",)  # formats only open3d reads here; it can read .ply and .xyz too
 _COLOR_FORMATS = (".ply", ".pcd", ".npz")  # formats that can store colours
 
 
@@ -32,10 +38,9 @@ def _suffix(path: Path) -> str:
     return ext
 
 
-def _open3d():
-    """Import open3d with its own warnings turned down to errors."""
-    import open3d  # slow: only when a PLY/PCD/XYZ is touched
-
+def _open3d(purpose: str):
+    """Import open3d with its own warnings turned down to errors; a one-line error if it cannot load."""
+    open3d = import_native("open3d", purpose)  # slow: only when a PCD (or backend="open3d") is touched
     open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
     return open3d
 
@@ -86,7 +91,7 @@ def _check_colors(path: Path, colors: np.ndarray, k: int) -> np.ndarray:
 
 def _read_open3d(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
     """open3d returns an empty cloud (no exception) for garbage: treat that as an error."""
-    o3d = _open3d()
+    o3d = _open3d(f"reading {path.name}")
     try:
         with silenced(2):  # open3d's RPly prints parse errors on fd 2
             cloud = o3d.io.read_point_cloud(str(path), format=ext[1:])
@@ -97,6 +102,40 @@ def _read_open3d(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
         raise TaxposeError(path, f"empty point cloud (0 points; not a valid {ext} file?)")
     colors = np.asarray(cloud.colors) if cloud.has_colors() else None
     return pts, colors
+
+
+def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    try:
+        pts, colors = ply.read_ply(path.read_bytes())
+    except PermissionError:
+        raise TaxposeError(path, "permission denied (file is not readable)") from None
+    except ValueError as err:
+        raise TaxposeError(path, f"cannot parse as .ply: {err}") from None
+    if pts.shape[0] == 0:
+        raise TaxposeError(path, "empty point cloud (0 points)")
+    return pts, colors
+
+
+def _read_xyz(path: Path) -> np.ndarray:
+    """One point a line, ``x y z`` (further columns ignored); blank lines and ``#`` comments skipped."""
+    rows = []
+    try:
+        text = path.read_text(errors="replace")
+    except PermissionError:
+        raise TaxposeError(path, "permission denied (file is not readable)") from None
+    for number, line in enumerate(text.splitlines(), start=1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        try:
+            if len(words) < 3:
+                raise ValueError
+            rows.append([float(w) for w in words[:3]])
+        except ValueError:
+            raise TaxposeError(path, f"cannot parse as .xyz: line {number} is not 'x y z' numbers") from None
+    if not rows:
+        raise TaxposeError(path, "empty point cloud (0 points)")
+    return np.array(rows, dtype=np.float64)  # (K, 3)
 
 
 def _load_numpy(path: Path, ext: str):
@@ -131,13 +170,25 @@ def _read_npz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return pts, colors
 
 
-def read_cloud_with_colors(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a cloud: points (K, 3) float64 and colours (K, 3) in [0, 1] or None."""
+def read_cloud_with_colors(
+    path: str | os.PathLike, backend: str = "numpy"
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a cloud: points (K, 3) float64 and colours (K, 3) in [0, 1] or None.
+
+    ``backend``: ``numpy`` reads PLY and XYZ with numpy (PCD always goes through open3d); ``open3d``
+    reads those through open3d as well.
+    """
+    if backend not in ("numpy", "open3d"):
+        raise ValueError(f"unknown backend {backend!r}")
     path = Path(path)
     ext = _suffix(path)
     _check_readable(path)
-    if ext in _OPEN3D_FORMATS:
+    if ext in _OPEN3D_FORMATS or (backend == "open3d" and ext in (".ply", ".xyz")):
         pts, colors = _read_open3d(path, ext)
+    elif ext == ".ply":
+        pts, colors = _read_ply(path)
+    elif ext == ".xyz":
+        pts, colors = _read_xyz(path), None
     elif ext == ".npy":
         pts, colors = _load_numpy(path, ext), None
         if not isinstance(pts, np.ndarray):
@@ -150,14 +201,14 @@ def read_cloud_with_colors(path: str | os.PathLike) -> tuple[np.ndarray, np.ndar
     return pts, colors
 
 
-def read_cloud(path: str | os.PathLike) -> np.ndarray:
+def read_cloud(path: str | os.PathLike, backend: str = "numpy") -> np.ndarray:
     """Read a cloud's points as a (K, 3) float64 array (K >= 1, all finite)."""
-    return read_cloud_with_colors(path)[0]
+    return read_cloud_with_colors(path, backend)[0]
 
 
-def _write_open3d(tmp: Path, ext: str, pts: np.ndarray, colors: np.ndarray | None) -> bool:
+def _write_open3d(tmp: Path, ext: str, pts: np.ndarray, colors: np.ndarray | None, name: str) -> bool:
     """open3d picks the format from the extension: write to ``tmp + ext``, then rename."""
-    o3d = _open3d()
+    o3d = _open3d(f"writing {name}")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     if colors is not None:
         cloud.colors = o3d.utility.Vector3dVector(colors)
@@ -176,7 +227,11 @@ def _write_open3d(tmp: Path, ext: str, pts: np.ndarray, colors: np.ndarray | Non
 def _write_numpy(tmp: Path, ext: str, pts: np.ndarray, colors: np.ndarray | None) -> None:
     """Through a file object, so numpy does not append its own extension."""
     with open(tmp, "wb") as f:
-        if ext == ".npy":
+        if ext == ".ply":
+            f.write(ply.ply_bytes(pts, colors))
+        elif ext == ".xyz":
+            np.savetxt(f, pts, fmt="%.17g")
+        elif ext == ".npy":
             np.save(f, pts)
         elif colors is None:
             np.savez(f, points=pts)
@@ -204,7 +259,7 @@ def write_cloud(
     try:
         with atomic_write(path) as tmp:
             if ext in _OPEN3D_FORMATS:
-                if not _write_open3d(tmp, ext, pts, colors):
+                if not _write_open3d(tmp, ext, pts, colors, path.name):
                     raise TaxposeError(path, f"open3d could not write the {ext} file")
             else:
                 _write_numpy(tmp, ext, pts, colors)

@@ -36,10 +36,6 @@ def _raises(path: Path, *fragments: str) -> TaxposeError:
     return info.value
 
 
-def test_supported_formats_constant():
-    assert set(SUPPORTED_FORMATS) == {".ply", ".pcd", ".xyz", ".npy", ".npz"}
-
-
 @pytest.mark.parametrize("ext", [".ply", ".pcd", ".xyz"])
 def test_open3d_round_trip(tmp_path, points, ext):
     path = tmp_path / f"cloud{ext}"
@@ -136,11 +132,14 @@ def test_empty_file(tmp_path, ext):
     _raises(p, "empty")
 
 
-@pytest.mark.parametrize("ext", [".ply", ".pcd", ".xyz"])
-def test_garbage_text(tmp_path, ext, capfd):
+@pytest.mark.parametrize(
+    "ext, problem",
+    [(".ply", "not a PLY file"), (".pcd", "empty point cloud"), (".xyz", "line 1 is not 'x y z' numbers")],
+)
+def test_garbage_text(tmp_path, ext, problem, capfd):
     p = tmp_path / f"junk{ext}"
     p.write_text("hello world\nthis is not a point cloud\n")
-    _raises(p, "empty point cloud")
+    _raises(p, problem)
     assert "RPly" not in capfd.readouterr().err  # open3d's C-level noise is silenced
 
 
@@ -227,7 +226,7 @@ def test_failed_write_leaves_no_temp(tmp_path, points, monkeypatch):
 
     monkeypatch.setattr(o3d.io, "write_point_cloud", half_write)
     with pytest.raises(TaxposeError, match="could not write"):
-        write_cloud(tmp_path / "o.ply", points)
+        write_cloud(tmp_path / "o.pcd", points)
     assert os.listdir(tmp_path) == []
 
 

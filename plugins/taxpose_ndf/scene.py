@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from taxpose_cli.native import import_native
+
 TABLE_TOP = 0.9625
 TABLE_X, TABLE_Y = (0.05, 0.95), (-0.675, 0.675)
 PLATE_HALF, PLATE_TOP = 0.103 / 2, 0.9715
@@ -49,7 +51,7 @@ class Scene:
     """One PyBullet client holding one NDF scene; :meth:`reset` rebuilds it from nothing."""
 
     def __init__(self, anchor: str, width: int = 640, height: int = 480):
-        import pybullet as p
+        p = import_native("pybullet", "the NDF simulation")
         import pybullet_data
 
         if anchor not in ("rack", "slab"):

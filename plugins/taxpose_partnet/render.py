@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from taxpose_cli.native import import_native
+
 OPEN_FRACTION = 0.9
 
 
@@ -50,7 +52,7 @@ class Scene:
 
     def __init__(self):
         with quiet():
-            import pybullet as p
+            p = import_native("pybullet", "rendering PartNet-Mobility scenes")
 
             self.p = p
             self.client = p.connect(p.DIRECT)

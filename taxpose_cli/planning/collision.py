@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from taxpose_cli.native import import_native
+
 if TYPE_CHECKING:
     from taxpose_cli.planning.meshing import Reconstruction
 
@@ -40,7 +42,7 @@ def table_height(clouds: list[np.ndarray], recs: list["Reconstruction"], support
 
 def _bvh(mesh):
     """An FCL BVHModel of a trimesh (vertices (V, 3), faces (F, 3))."""
-    import fcl
+    fcl = import_native("fcl", "collision checking")
 
     model = fcl.BVHModel()
     model.beginModel(len(mesh.vertices), len(mesh.faces))

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from taxpose_cli.errors import TaxposeError
+from taxpose_cli.native import import_native
 from taxpose_cli.planning.collision import CollisionChecker
 
 EXIT_CODES = {"success": 0, "goal_in_collision": 3, "start_in_collision": 4, "no_path": 5}
@@ -96,8 +97,8 @@ def _middle_first(n: int) -> list[int]:
 
 def planner_names() -> list[str]:
     """The geometric planners this OMPL build offers."""
-    import ompl.base as ob
-    import ompl.geometric as og
+    ob = import_native("ompl.base", "planning")
+    og = import_native("ompl.geometric", "planning")
 
     return sorted(n for n in dir(og) if isinstance(getattr(og, n), type) and issubclass(getattr(og, n), ob.Planner))
 
