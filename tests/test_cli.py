@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import numpy as np
 import pytest
 import torch
@@ -40,8 +41,9 @@ def trained(tmp_path_factory):
 def test_help_lists_the_commands():
     result = invoke("--help")
     assert result.exit_code == 0
-    for command in ("pretrain", "train", "predict", "plan", "export", "tasks", "data"):
-        assert command in result.output
+    for command in ("pretrain", "train", "predict", "plan", "export", "tasks", "data", "eval"):
+        # a whole word: "train" must not be found inside "pretrain"
+        assert re.search(rf"(?<![\w-]){command}(?![\w-])", result.output), command
 
 
 def test_train_writes_the_run_directory(trained):

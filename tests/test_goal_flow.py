@@ -75,14 +75,24 @@ def test_sampling_helpers():
 
 
 def test_loss_terms():
+    """Known flows give known losses: exact flow 0; every point off by a 3-4-0 cm vector 0.05² m²;
+    one point of N off by 1 cm, 1e-4 / N; and the gradient reaches the flow head."""
     net = GoalFlow(GoalFlowConfig(**TINY))
     P_a, P_b, T_gt = _pair()
     pred = net(P_a, P_b)
+    target = se3.transform_points(T_gt, P_a)
+    exact = goal_flow_loss(pred._replace(V_a=target), T_gt, P_a, P_b)
+    assert float(exact.total) < 1e-12 and exact.cons == 0
+    shifted = goal_flow_loss(pred._replace(V_a=target + torch.tensor([0.03, 0.04, 0.0])), T_gt, P_a, P_b)
+    assert float(shifted.total) == pytest.approx(0.05**2, rel=1e-4)
+    one = target.clone()
+    one[0, 0, 2] += 0.01
+    single = goal_flow_loss(pred._replace(V_a=one), T_gt, P_a, P_b)
+    assert float(single.total) == pytest.approx(1e-4 / (one.shape[0] * one.shape[1]), rel=1e-3)
     terms = goal_flow_loss(pred, T_gt, P_a, P_b)
-    want = ((pred.V_a - se3.transform_points(T_gt, P_a)) ** 2).sum(-1).mean()
-    assert torch.allclose(terms.total, want) and terms.cons == 0 and not terms.disp.requires_grad
+    assert not terms.disp.requires_grad
     terms.total.backward()
-    assert all(p.grad is not None for p in net.head.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.head.parameters())
 
 
 def test_overfits_one_pair():

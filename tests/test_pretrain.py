@@ -61,13 +61,27 @@ def test_pretraining_lowers_the_loss_and_raises_invariance(tmp_path, post_catego
     assert emb["kind"] == "taxpose-embedding" and emb["category"] == "post"
 
 
-def test_invariance_score_bounds():
-    from taxpose_cli.model.dgcnn import DGCNN
+class _DistanceFeatures(torch.nn.Module):
+    """Per-point features that are exactly SE(3)-invariant: sorted distances to every point of the cloud."""
 
+    def forward(self, x):
+        return torch.cdist(x, x).sort(dim=-1).values
+
+
+class _PositionFeatures(torch.nn.Module):
+    """Features that rotate with the cloud: the (centred) coordinates themselves."""
+
+    def forward(self, x):
+        return x
+
+
+def test_invariance_score_is_one_for_invariant_features_and_low_for_equivariant_ones():
     torch.manual_seed(0)
-    clouds = torch.randn(2, 50, 3)
-    score = invariance_score(DGCNN(16, 8), clouds, torch.Generator().manual_seed(0))
-    assert 0.0 <= score <= 1.0
+    clouds = torch.randn(3, 60, 3)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    assert invariance_score(_DistanceFeatures(), clouds, gen()) == 1.0
+    # coordinates move with the random rotation: the nearest feature is rarely the same point
+    assert invariance_score(_PositionFeatures(), clouds, gen()) < 0.3
 
 
 def sets(*items):

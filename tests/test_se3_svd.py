@@ -134,8 +134,30 @@ def test_svd_gradients_are_finite_and_correct(gen):
                                                                         generator=gen)).requires_grad_()
     w = torch.rand(1, 12, dtype=torch.float64, generator=gen).requires_grad_()
     assert torch.autograd.gradcheck(lambda V, w: weighted_svd(P, V, w), (V, w))
-    T = weighted_svd(P.float(), V.float().detach().requires_grad_(), w.float())
-    T.sum().backward()
+    # the fp32 path (what training runs) gives the fp64 gradients to fp32 accuracy
+    V.grad = w.grad = None
+    weighted_svd(P, V, w).sum().backward()
+    V32, w32 = V.detach().float().requires_grad_(), w.detach().float().requires_grad_()
+    weighted_svd(P.float(), V32, w32).sum().backward()
+    assert torch.isfinite(V32.grad).all() and torch.isfinite(w32.grad).all()
+    torch.testing.assert_close(V32.grad.double(), V.grad, rtol=1e-3, atol=1e-4)
+    torch.testing.assert_close(w32.grad.double(), w.grad, rtol=1e-3, atol=1e-4)
+
+
+def test_bidirectional_translation_weighs_halves_by_point_count(gen):
+    """App. D, Eq. 14a: the halves agree on R but not on t; t = N_A/N t_A + N_B/N t_B, each half's
+    translation taken from its own weighted centroids (weights inside a half move only its centroid)."""
+    R = random_T(1, gen)[:, :3, :3]
+    t_a, t_b = torch.tensor([[0.3, 0.0, 0.0]], dtype=torch.float64), torch.tensor([[0.0, -0.2, 0.1]], dtype=torch.float64)
+    P_A = torch.randn(1, 30, 3, dtype=torch.float64, generator=gen)
+    P_B = torch.randn(1, 90, 3, dtype=torch.float64, generator=gen)
+    V_A = se3.transform_points(se3.make_transform(R, t_a), P_A)  # A's half says (R, t_a)
+    V_B = se3.transform_points(se3.invert(se3.make_transform(R, t_b)), P_B)  # B's half says (R, t_b)
+    w_A = torch.rand(1, 30, dtype=torch.float64, generator=gen)
+    w_B = torch.rand(1, 90, dtype=torch.float64, generator=gen)
+    T = weighted_svd(P_A, V_A, w_A / w_A.sum(), P_B, V_B, w_B / w_B.sum())
+    torch.testing.assert_close(T[:, :3, :3], R, atol=1e-10, rtol=0)
+    torch.testing.assert_close(T[:, :3, 3], 0.25 * t_a + 0.75 * t_b, atol=1e-10, rtol=0)
 
 
 def test_svd_stays_fp32_under_bf16_autocast(gen):
