@@ -46,6 +46,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,  # help text is shown as written: "[default: ...]" and "[data/models/...]" survive
 )
 
 _state = {"debug": False}

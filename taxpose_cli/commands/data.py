@@ -12,7 +12,7 @@ import typer
 
 from taxpose_cli.commands.plugin_hooks import DataGroup
 
-app = typer.Typer(help="Inspect and make HDF5 datasets.", no_args_is_help=True, cls=DataGroup)
+app = typer.Typer(help="Inspect and make HDF5 datasets.", no_args_is_help=True, cls=DataGroup, rich_markup_mode=None)
 
 
 @app.callback()

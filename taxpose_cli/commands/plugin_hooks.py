@@ -7,8 +7,24 @@ plugins, and a group with no plugin behind it does not appear at all.
 
 from __future__ import annotations
 
+import re
+
 import typer
 from typer.core import TyperGroup
+
+_COMMAND_LINE = re.compile(r"^\s+(taxpose|torchrun|make|python)\b")
+
+
+def keep_examples(cmd):
+    """Mark each help paragraph that holds indented command lines (an "Examples:" block) with click's
+    no-rewrap marker ``\\b``, so that ``--help`` shows one example a line; returns ``cmd``."""
+    if cmd is not None and cmd.help and "\b" not in cmd.help:
+        paragraphs = re.split(r"\n\s*\n", cmd.help)
+        cmd.help = "\n\n".join(
+            "\b\n" + par if any(_COMMAND_LINE.match(line) for line in par.splitlines()) else par
+            for par in paragraphs
+        )
+    return cmd
 
 HOOK_HELP = {
     "generate": "Generate a task's HDF5 dataset (demos or test pairs).",
@@ -36,9 +52,9 @@ class PluginHookGroup(TyperGroup):
         plugin = plugins_with(self.hook).get(name)
         if plugin is None:
             return None
-        sub = typer.Typer(add_completion=False)
+        sub = typer.Typer(add_completion=False, rich_markup_mode=None)
         sub.command(name, help=plugin.hooks[self.hook].__doc__ or plugin.description)(plugin.hooks[self.hook])
-        return typer.main.get_command(sub)
+        return keep_examples(typer.main.get_command(sub))
 
 
 class HookAwareGroup(TyperGroup):
@@ -52,7 +68,7 @@ class HookAwareGroup(TyperGroup):
     def get_command(self, ctx, name: str):
         if name in self.hooks and plugins_with(name):
             return PluginHookGroup(name)
-        return super().get_command(ctx, name)
+        return keep_examples(super().get_command(ctx, name))
 
 
 class DataGroup(HookAwareGroup):
