@@ -40,7 +40,14 @@ class atomic_write:
         self.tmp = atomic_path(self.final)
 
     def __enter__(self) -> Path:
-        self.final.parent.mkdir(parents=True, exist_ok=True)
+        if self.final.is_dir():
+            raise TaxposeError(self.final, "is a directory: name the file to write")
+        try:
+            self.final.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise TaxposeError(self.final, f"cannot create its folder: {err.strerror or err}") from None
+        if not os.access(self.final.parent, os.W_OK):
+            raise TaxposeError(self.final, "cannot write here: the folder is not writable")
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
@@ -53,8 +60,10 @@ class atomic_write:
                 else:
                     os.replace(self.tmp, self.final)
                 return False
-        except OSError:
+        except OSError as err:
             self.tmp.unlink(missing_ok=True)
-            raise
+            raise TaxposeError(self.final, f"cannot write: {err.strerror or err}") from None
         self.tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):  # the writer failed (a full disk, a read-only or special file system)
+            raise TaxposeError(self.final, f"cannot write: {exc.strerror or exc}") from None
         return False

@@ -1,0 +1,54 @@
+"""`-o` that names a directory or a path that cannot be written: one line naming it, exit code 2, and no
+temporary file left behind, for every command that writes through the atomic writer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from taxpose_cli.checkpoint import shipped_model
+from taxpose_cli.cloud_io import write_cloud
+from taxpose_cli.errors import TaxposeError, atomic_write
+
+
+@pytest.fixture
+def pair(tmp_path):
+    rng = np.random.default_rng(0)
+    write_cloud(tmp_path / "a.xyz", rng.random((300, 3)) * 0.1)
+    write_cloud(tmp_path / "b.xyz", rng.random((300, 3)) * 0.1 + 0.3)
+    return tmp_path / "a.xyz", tmp_path / "b.xyz"
+
+
+def _run(*args) -> tuple[int, str]:
+    from taxpose_cli.cli import app
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    return result.exit_code, result.output.strip()
+
+
+@pytest.mark.parametrize("command", ["predict", "export"])
+def test_output_directory_is_one_line_exit_2(tmp_path, pair, command):
+    out = tmp_path / "somewhere"
+    out.mkdir()
+    if command == "predict":
+        code, text = _run("predict", *pair, "--task", "ndf.mug_place", "-o", out)
+    else:
+        code, text = _run("export", shipped_model("ndf.mug_place"), "-o", out)
+    assert code == 2
+    assert text == f"error: {out}: is a directory: name the file to write"
+    assert list(out.iterdir()) == []
+
+
+def test_unwritable_target_is_one_line_exit_2(pair):
+    code, text = _run("predict", *pair, "--task", "ndf.mug_place", "-o", "/proc/taxpose_pose.json")
+    assert code == 2 and text.startswith("error: /proc/taxpose_pose.json: cannot write") and "\n" not in text
+
+
+def test_a_failing_writer_leaves_nothing(tmp_path):
+    target = tmp_path / "x.json"
+    with pytest.raises(TaxposeError, match="cannot write: No space left"):
+        with atomic_write(target) as tmp:
+            tmp.write_text("half")
+            raise OSError(28, "No space left on device")
+    assert list(tmp_path.iterdir()) == []
