@@ -52,3 +52,21 @@ def test_a_failing_writer_leaves_nothing(tmp_path):
             tmp.write_text("half")
             raise OSError(28, "No space left on device")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_confirmations_go_to_stderr(tmp_path):
+    """export and merge write files: their "wrote ..." lines are for the user (stderr), stdout stays empty."""
+    from taxpose_cli.cli import app
+    from taxpose_cli.dataset import write_dataset
+    from taxpose_cli.dataset_schema import Demo
+
+    runner = CliRunner()
+    exported = runner.invoke(app, ["export", str(shipped_model("ndf.mug_place")), "-o", str(tmp_path / "m.pt")])
+    assert exported.exit_code == 0 and exported.stdout == "" and "wrote" in exported.stderr
+    rng = np.random.default_rng(1)
+    for name in ("s0.h5", "s1.h5"):
+        write_dataset(tmp_path / name, [Demo(rng.random((20, 3)), rng.random((30, 3)))], task="test.place", seed=0)
+    merged = runner.invoke(app, ["data", "merge", str(tmp_path / "s0.h5"), str(tmp_path / "s1.h5"), "-o",
+                                 str(tmp_path / "all.h5")])
+    assert merged.exit_code == 0, merged.output
+    assert merged.stdout == "" and "wrote" in merged.stderr and "2 demos" in merged.stderr

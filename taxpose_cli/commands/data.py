@@ -107,4 +107,4 @@ def merge(
     generator = {**key(first)[4], "merged_from": [str(f) for f in files]}
     write_dataset(out, [demo for ds in datasets for demo in ds], task=first.task, phase=first.phase,
                   generator=generator, seed=first.seed, goal_names=first.goal_names)
-    typer.echo(f"wrote {out}: {sum(len(ds) for ds in datasets)} demos from {len(files)} files")
+    typer.echo(f"wrote {out}: {sum(len(ds) for ds in datasets)} demos from {len(files)} files", err=True)

@@ -23,4 +23,4 @@ def export(
     payload = export_model(model, out, half)
     size = out.stat().st_size / 2**20
     typer.echo(f"wrote {out}: task {payload.get('task') or '-'}, step {payload['step']}, "
-               f"{'float16' if half else 'float32'} weights, {size:.1f} MiB")
+               f"{'float16' if half else 'float32'} weights, {size:.1f} MiB", err=True)  # stdout stays for data
