@@ -14,6 +14,7 @@ import typer
 from taxpose_cli import __version__
 from taxpose_cli.commands import data as data_cmd
 from taxpose_cli.commands import export as export_cmd
+from taxpose_cli.commands import models as models_cmd
 from taxpose_cli.commands import plan as plan_cmd
 from taxpose_cli.commands import predict as predict_cmd
 from taxpose_cli.commands import pretrain as pretrain_cmd
@@ -67,6 +68,7 @@ def _main(
 
 
 app.command("tasks")(tasks_cmd.tasks)
+app.command("models")(models_cmd.models)
 app.add_typer(data_cmd.app, name="data")
 app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)

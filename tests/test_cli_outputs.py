@@ -70,3 +70,27 @@ def test_confirmations_go_to_stderr(tmp_path):
                                  str(tmp_path / "all.h5")])
     assert merged.exit_code == 0, merged.output
     assert merged.stdout == "" and "wrote" in merged.stderr and "2 demos" in merged.stderr
+
+
+def test_models_lists_the_shipped_models(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    from taxpose_cli.cli import app
+    from taxpose_cli.checkpoint import models_dir
+
+    runner = CliRunner()
+    listing = json.loads(runner.invoke(app, ["models", "--json"]).stdout)
+    by_task = {m["task"]: m for m in listing}
+    assert {"ndf.mug_place", "ndf.mug_grasp"} <= set(by_task)
+    place = by_task["ndf.mug_place"]
+    assert place["size_mib"] == round((models_dir() / place["file"]).stat().st_size / 2**20, 1)
+    assert place["step"] > 0 and place["validation"]["val_rot_err_deg"] > 0 and place["trained_on"]
+    # a folder of the user's own ($TAXPOSE_MODELS): listed from the checkpoint alone, no manifest needed
+    shutil.copy(models_dir() / place["file"], tmp_path / "mine.pt")
+    monkeypatch.setenv("TAXPOSE_MODELS", str(tmp_path))
+    mine = json.loads(runner.invoke(app, ["models", "--json"]).stdout)
+    assert [(m["file"], m["task"], "trained_on" in m) for m in mine] == [("mine.pt", "ndf.mug_place", False)]
+    (tmp_path / "models.json").write_text("{not json")
+    bad = runner.invoke(app, ["models"])
+    assert bad.exit_code == 2 and "models.json: not valid JSON" in bad.output
