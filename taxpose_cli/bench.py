@@ -154,8 +154,16 @@ def _dense_kernel_calls(fn) -> collections.Counter:
     on this thread (an op inside another counted op, e.g. ``mm`` calling ``addmm``, is the same work)."""
     from torch.profiler import profile
 
-    with profile(record_shapes=True) as prof:
+    from taxpose_cli.quiet import silenced
+
+    prof = profile(record_shapes=True)
+    with silenced(2):  # the profiler's C++ side prints "USDT: ... profiler_start/stop" lines on stderr
+        prof.__enter__()
+    try:
         fn()
+    finally:
+        with silenced(2):
+            prof.__exit__(None, None, None)
 
     def below(e):
         for c in e.cpu_children:

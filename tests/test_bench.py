@@ -52,3 +52,13 @@ def test_kernel_floor_of_a_training_step_sees_the_six_attentions_forward_and_bac
     assert count("aten::_scaled_dot_product_flash_attention_for_cpu") == 6
     assert count("aten::_scaled_dot_product_flash_attention_for_cpu_backward") == 6
     assert all((80, 80) not in shapes for _, shapes in calls)  # the sparse k-NN adjacency is left out
+
+
+def test_the_profiler_prints_nothing(capfd):
+    """torch.profiler's C++ side writes "USDT: ... profiler_start" lines straight to fd 2: the bench hides them."""
+    import torch
+
+    calls = bench._dense_kernel_calls(lambda: torch.ones(8, 8) @ torch.ones(8, 8))
+    assert sum(calls.values()) >= 1
+    out, err = capfd.readouterr()
+    assert "USDT" not in err and "profiler_st" not in err
