@@ -94,3 +94,22 @@ def test_models_lists_the_shipped_models(tmp_path, monkeypatch):
     (tmp_path / "models.json").write_text("{not json")
     bad = runner.invoke(app, ["models"])
     assert bad.exit_code == 2 and "models.json: not valid JSON" in bad.output
+
+
+def test_predict_without_a_model_names_the_shipped_ones(pair):
+    code, text = _run("predict", *pair)
+    assert code == 2 and text.startswith("error: --model: missing")
+    assert "shipped: ndf.mug_grasp, ndf.mug_place" in text
+
+
+def test_plan_takes_device_precision_and_task_like_predict(tmp_path, pair):
+    import json
+
+    out = tmp_path / "path.json"
+    code, text = _run("plan", *pair, "--task", "ndf.mug_place", "--device", "cpu", "--precision", "fp32",
+                      "--max-checks", "500", "-o", out)
+    assert code in (0, 3, 5), text  # the goal of random clouds may collide; the path.json says which
+    inputs = json.loads(out.read_text())["inputs"]
+    assert inputs["model"]["task"] == "ndf.mug_place" and inputs["precision"] == "fp32" and inputs["device"] == "cpu"
+    code, text = _run("plan", *pair, "-m", shipped_model("ndf.mug_place"), "--task", "ndf.mug_grasp", "-o", out)
+    assert code == 2 and "checkpoint is for task 'ndf.mug_place', not 'ndf.mug_grasp'" in text

@@ -41,6 +41,10 @@ def plan(
     support_z: Optional[float] = typer.Option(None, "--support-z", help="Height of the table plane (default: lowest z of both clouds)."),
     no_support: bool = typer.Option(False, "--no-support", help="No table plane."),
     render: Optional[Path] = typer.Option(None, "--render", help="PNG: anchor red, start blue, goal green, path grey."),
+    device: str = typer.Option("auto", "--device", help="With --model: auto, cpu or cuda."),
+    precision: str = typer.Option("auto", "--precision", help="With --model: auto, fp32 or bf16."),
+    task: Optional[str] = typer.Option(None, "--task", help="With --model, refuse a model trained for another task; "
+                                       "without --pose or --model, predict with the task's shipped model."),
 ):
     """Plan a collision-free SE(3) path that moves ACTION from where it is to its goal relative to ANCHOR.
 
@@ -53,8 +57,12 @@ def plan(
     from taxpose_cli.cloud_io import read_cloud
     from taxpose_cli.errors import TaxposeError
 
+    if pose is None and model is None and task is not None:
+        from taxpose_cli.checkpoint import shipped_model
+
+        model = shipped_model(task)
     if (pose is None) == (model is None):
-        raise TaxposeError(None, "give the goal as either --pose pose.json or --model CKPT")
+        raise TaxposeError(None, "give the goal as either --pose pose.json, --model CKPT or --task T (its shipped model)")
     for name, value, ok in (("--voxel", voxel, math.isfinite(voxel) and voxel > 0),
                             ("--max-checks", max_checks, max_checks >= 1),
                             ("--seed", seed, 0 <= seed < 2**32 - 1),
@@ -67,9 +75,9 @@ def plan(
     else:
         from taxpose_cli.commands.predict import Predictor
 
-        predictor = Predictor(model, "auto", "auto", seed)
+        predictor = Predictor(model, device, precision, seed, task)
         T_goal = _orthonormal(np.asarray(predictor.single(action, anchor, goal, None, None)["transform"], dtype=np.float64))
-        source = {"model": predictor.model_info}
+        source = {"model": predictor.model_info, "device": str(predictor.device), "precision": predictor.precision}
     record, result, _ = run_plan(pts_a, pts_b, T_goal, planner=planner, seed=seed, max_checks=max_checks,
                                      voxel=voxel, support_z=support_z, support=not no_support)
     record["inputs"] = {"action": str(action), "anchor": str(anchor), "action_points": len(pts_a),

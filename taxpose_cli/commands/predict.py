@@ -45,7 +45,11 @@ def predict(
         raise TaxposeError("--pairs", "--moved and --render apply to a single pair only")
     if model is None:
         if task is None:
-            raise TaxposeError("--model", "missing: give --model FILE, or --task T for the shipped model of T")
+            from taxpose_cli.commands.models import shipped_models
+
+            tasks = ", ".join(m["task"] for m in shipped_models()) or "none installed"
+            raise TaxposeError("--model", f"missing: give --model FILE, or --task T for the shipped model of T "
+                                          f"(shipped: {tasks})")
         from taxpose_cli.checkpoint import shipped_model
 
         model = shipped_model(task)
