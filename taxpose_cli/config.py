@@ -21,6 +21,7 @@ from taxpose_cli.model.goal_flow import GoalFlowConfig
 from taxpose_cli.model.taxpose import ModelConfig
 
 ROTATION_MODES = ("so3", "yaw", "tilt", "yaw_tilt", "none")
+FLIP_AXES = ("flip_x", "flip_y", "flip_z")
 
 
 @dataclass
@@ -81,13 +82,23 @@ class TrainConfig:
     batch_size: int = 8  # pairs per step (per process under torchrun)
     lr: float = 1e-4  # Adam
     weight_decay: float = 0.0
-    grad_clip: float = 0.0  # max gradient norm; 0 = off
+    grad_clip: float = 0.0  # max global gradient norm; 0 = off
+    # learning rate per step (stopping.lr_at): "constant" (lr), "cosine" (warm-up, then a half cosine from lr
+    # to min_lr at train.steps), "onecycle" (a rise from lr/25 over warmup_steps, 30 % of the steps if 0,
+    # then the cosine down to min_lr)
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0  # linear warm-up from ~0 to lr (constant, cosine); the rise of onecycle
+    min_lr: float = 0.0  # the rate cosine and onecycle end at
     seed: int = 0
     checkpoint_every: int = 500  # steps between checkpoints (always one at the end)
     val_every: int = 500  # steps between validations
     val_samples: int = 32  # validation pairs (fixed random transforms of the held-out demos)
     log_every: int = 10  # steps between metric lines
     freeze_embedding: bool = False  # keep both DGCNNs fixed (Table 6 "no fine-tuning"; use with pretrained ones)
+    # validation errors: "flip_x|y|z": the action looks the same turned 180° about that axis of its demo frame
+    # through its centroid (the Panda hand about its approach axis), so a prediction is scored against the
+    # nearer of the ground truth and its flipped twin (the one of lesser rotation error); "none": as drawn
+    val_symmetry: str = "none"
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "checkpoint_every", "val_every", "val_samples", "log_every"):
@@ -95,6 +106,14 @@ class TrainConfig:
                 raise ValueError(f"train.{name} = {getattr(self, name)}; expected ≥ 1")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"train.lr = {self.lr}; expected > 0")
+        _check_choice("train.lr_schedule", self.lr_schedule, ("constant", "cosine", "onecycle"))
+        if self.warmup_steps < 0:
+            raise ValueError(f"train.warmup_steps = {self.warmup_steps}; expected ≥ 0")
+        if not 0.0 <= self.min_lr <= self.lr:
+            raise ValueError(f"train.min_lr = {self.min_lr}; expected between 0 and train.lr = {self.lr}")
+        if not (self.grad_clip >= 0 and math.isfinite(self.grad_clip)):
+            raise ValueError(f"train.grad_clip = {self.grad_clip}; expected ≥ 0 (0 = off)")
+        _check_choice("train.val_symmetry", self.val_symmetry, ("none", *FLIP_AXES))
 
 
 @dataclass

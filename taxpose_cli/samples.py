@@ -24,6 +24,7 @@ class Batch(NamedTuple):
     P_b: torch.Tensor  # (B, N, 3) anchor points, moved by T_β
     T_gt: torch.Tensor  # (B, 4, 4) ground-truth cross-pose T_AB
     goal: torch.Tensor  # (B,) goal index (-1 when not goal-conditioned)
+    T_alpha: torch.Tensor | None = None  # (B, 4, 4) the action's random transform T_α (float64)
 
 
 def random_transforms(n: int, mode: str, max_angle_deg: float, max_translation: float,
@@ -60,6 +61,23 @@ def least_rotation_about_axis(T_gt: torch.Tensor, T_alpha: torch.Tensor) -> torc
     S = se3.make_transform(se3.axis_angle_to_matrix(T_gt.new_tensor([0.0, 0.0, 1.0]).expand(len(theta), 3),
                                                      theta), T_gt.new_zeros(len(theta), 3))
     return T_gt @ T_alpha @ S @ se3.invert(T_alpha)
+
+
+FLIP_AXIS = {"flip_x": (1.0, 0.0, 0.0), "flip_y": (0.0, 1.0, 0.0), "flip_z": (0.0, 0.0, 1.0)}
+
+
+def flipped_ground_truth(T_gt: torch.Tensor, T_alpha: torch.Tensor, symmetry: str) -> torch.Tensor:
+    """The twin of each ground truth of an action that looks the same turned 180° about an axis.
+
+    If the demo's action (centred on its mean) is unchanged by F = the half turn about ``symmetry``'s axis of
+    the demo frame ("flip_x", "flip_y", "flip_z"), then T_β T_demo F T_α⁻¹ = T_gt · T_α F T_α⁻¹ puts it in
+    the same place as T_gt: (B, 4, 4), in T_gt's dtype.
+    """
+    T_alpha = T_alpha.to(T_gt.dtype)
+    axis = T_gt.new_tensor(FLIP_AXIS[symmetry]).expand(len(T_gt), 3)
+    F = se3.make_transform(se3.axis_angle_to_matrix(axis, T_gt.new_full((len(T_gt),), math.pi)),
+                           T_gt.new_zeros(len(T_gt), 3))
+    return T_gt @ T_alpha @ F @ se3.invert(T_alpha)
 
 
 class PairSampler:
@@ -138,7 +156,7 @@ class PairSampler:
         T_gt = T_beta @ torch.from_numpy(np.stack(T_demo)) @ se3.invert(T_alpha)  # T_β T_demo T_α⁻¹
         if cfg.action_symmetry == "z":
             T_gt = least_rotation_about_axis(T_gt, T_alpha)
-        return Batch(P_a.float(), P_b.float(), T_gt.float(), torch.tensor(goals, dtype=torch.long))
+        return Batch(P_a.float(), P_b.float(), T_gt.float(), torch.tensor(goals, dtype=torch.long), T_alpha)
 
     def state_dict(self) -> dict:
         return {"numpy": self.rng.bit_generator.state, "torch": self.gen.get_state()}

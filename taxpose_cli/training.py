@@ -14,6 +14,7 @@ state of every process, so a killed run continues exactly where its last checkpo
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -28,7 +29,8 @@ from taxpose_cli.config import Config, from_dict, to_toml
 from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_cli.model import build_network, network_loss, num_goals
 from taxpose_cli.model.taxpose import precision_context
-from taxpose_cli.samples import PairSampler
+from taxpose_cli.samples import PairSampler, flipped_ground_truth
+from taxpose_cli.stopping import StopState, lr_at, metric_names, parse_until
 
 
 def resolve_device(name: str) -> torch.device:
@@ -84,18 +86,34 @@ def init_distributed(device: torch.device) -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size())
 
 
+def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor, T_alpha: torch.Tensor | None = None,
+                symmetry: str = "none") -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation (°) and translation errors (B,) of predicted cross-poses; under a ``symmetry`` ("flip_z", ...,
+    see samples.flipped_ground_truth) against whichever of the ground truth and its twin is the nearer in
+    rotation, both errors from that one."""
+    rot = se3.rotation_error_deg(T_pred[:, :3, :3], T_gt[:, :3, :3])
+    trans = se3.translation_error(T_pred[:, :3, 3], T_gt[:, :3, 3])
+    if symmetry != "none":
+        twin = flipped_ground_truth(T_gt, T_alpha, symmetry)
+        rot_f = se3.rotation_error_deg(T_pred[:, :3, :3], twin[:, :3, :3])
+        use = rot_f < rot
+        rot = torch.where(use, rot_f, rot)
+        trans = torch.where(use, se3.translation_error(T_pred[:, :3, 3], twin[:, :3, 3]), trans)
+    return rot, trans
+
+
 @torch.no_grad()
-def evaluate(model, batches: Sequence, device, precision: str) -> dict[str, float]:
-    """Mean rotation (°) and translation (m) errors of the predicted T_AB on fixed batches."""
+def evaluate(model, batches: Sequence, device, precision: str, symmetry: str = "none") -> dict[str, float]:
+    """Mean and median rotation (°) and translation (m) errors of the predicted T_AB on fixed batches."""
     modes = [m.training for m in model.modules()]
     model.eval()
     rot, trans = [], []
     for b in batches:
         with precision_context(device, precision):
             pred = model(b.P_a.to(device), b.P_b.to(device), b.goal.to(device) if (b.goal >= 0).all() else None)
-        T_pred, T_gt = pred.T_ab.cpu().double(), b.T_gt.double()
-        rot.append(se3.rotation_error_deg(T_pred[:, :3, :3], T_gt[:, :3, :3]))
-        trans.append(se3.translation_error(T_pred[:, :3, 3], T_gt[:, :3, 3]))
+        r, t = pose_errors(pred.T_ab.cpu().double(), b.T_gt.double(), b.T_alpha, symmetry)
+        rot.append(r)
+        trans.append(t)
     for m, mode in zip(model.modules(), modes):
         m.training = mode
     rot_all, trans_all = torch.cat(rot), torch.cat(trans)
@@ -158,13 +176,39 @@ def train(
     precision: str = "auto",
     progress: Callable | None = None,
     pretrained: dict[str, Path] | None = None,
+    until: str | None = None,
+    patience: int = 0,
+    select: str | None = None,
+    max_minutes: float = 0.0,
+    started: float | None = None,
+    report: dict | None = None,
 ) -> dict:
     """Train a TAX-Pose model on ``demos``; returns the final validation metrics.
 
     ``progress(step, total, terms: dict)`` is called after every step on the main process.
     ``pretrained``: {"action": path, "anchor": path} embedding checkpoints of ``taxpose pretrain``
     loaded into the DGCNNs before training (ignored on resume, where the checkpoint has the weights).
+
+    Stopping (:mod:`taxpose_cli.stopping`): ``until`` (an expression over the validation metrics) and
+    ``patience`` (validations without improvement of ``select``, 0 = off) end the run early; with either,
+    ``model.pt`` is the best validation's weights (``best.json`` names its step). ``max_minutes`` (0 = off)
+    ends this invocation at a wall-clock budget with a checkpoint and no ``model.pt``: ``resume`` continues.
+    ``started``: the ``time.perf_counter()`` the run's clock starts from (default: now); every metrics line
+    gets ``elapsed_s``, accumulated over resumes. ``report``, if given, is filled with {"stopped": "steps" |
+    "until" | "patience" | "max_minutes", "step", "best_step", "elapsed_s"}.
     """
+    t_start = time.perf_counter() if started is None else started
+    if patience < 0:
+        raise TaxposeError("--patience", f"{patience}; expected ≥ 0 (0 = off)")
+    if not (max_minutes >= 0 and math.isfinite(max_minutes)):
+        raise TaxposeError("--max-minutes", f"{max_minutes}; expected > 0")
+    val_name = "val" if val_demos else "fit"  # "fit": fixed fresh transforms of the training demos
+    known = metric_names(val_name)
+    condition = parse_until(until, known) if until else None
+    select = select or f"{val_name}_rot_err_deg"
+    if select not in known:
+        raise TaxposeError("--select", f"unknown metric {select!r} (this run logs {', '.join(known)})")
+    stopping = condition is not None or patience > 0
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
     dist = init_distributed(dev)
@@ -182,6 +226,10 @@ def train(
             if getattr(saved, section) != getattr(cfg, section):
                 raise TaxposeError(last, f"cannot resume with different {section} settings than the checkpoint")
         start_step = int(state["step"])
+        saved_stop = state.get("stop")
+        if stopping and saved_stop and (saved_stop["select"], saved_stop.get("until")) != (select, until):
+            raise TaxposeError(last, f"cannot resume with other --select/--until than the run's "
+                                     f"({saved_stop['select']}, {saved_stop.get('until')!r})")
     elif dist.main and last.exists():
         raise TaxposeError(out_dir, "already holds a run (checkpoints/last.pt): pass --resume, or a new --out")
 
@@ -217,7 +265,14 @@ def train(
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
     val = fixed_batches(val_demos or demos, cfg, cfg.train.seed + 777, cfg.train.batch_size) if dist.main else []
-    val_name = "val" if val_demos else "fit"  # "fit": fixed fresh transforms of the training demos
+    stop = StopState(select, until)
+    if stopping and state is not None and state.get("stop"):
+        stop = StopState.from_state(state["stop"])
+    elapsed_before = float(state.get("elapsed_s", 0.0)) if state else 0.0
+
+    def elapsed() -> float:
+        return elapsed_before + time.perf_counter() - t_start
+
     log = None
     if dist.main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -236,9 +291,19 @@ def train(
             return
         payload = {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
                    "model": model.state_dict(), "step": step, "optimizer": optim.state_dict(),
-                   "sampler_states": states, "metrics": metrics, "precision": prec}
+                   "sampler_states": states, "metrics": metrics, "precision": prec, "elapsed_s": elapsed()}
+        if stopping:
+            payload["stop"] = stop.state_dict()
         save_checkpoint(ckpt_dir / f"step_{step:06d}.pt", payload)
         save_checkpoint(last, payload)
+        if stopping:  # the best weights this checkpoint's state names stay; those of a killed run's future go
+            for old in ckpt_dir.glob("best_*.pt"):
+                if old.name != _best_name(stop.best_step):
+                    old.unlink()
+
+    def model_payload(step: int, metrics: dict) -> dict:
+        return {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(), "model": model.state_dict(),
+                "step": step, "metrics": metrics, "precision": prec, "elapsed_s": elapsed()}
 
     metrics: dict = dict(state.get("metrics", {})) if state else {}
 
@@ -249,8 +314,14 @@ def train(
                 e.eval()
 
     train_mode()
+    scheduled = cfg.train.lr_schedule != "constant" or cfg.train.warmup_steps > 0
+    reasons = (None, "until", "patience", "max_minutes")
+    reason, step = None, start_step
     t_last, steps_since = time.perf_counter(), 0
     for step in range(start_step + 1, cfg.train.steps + 1):
+        if scheduled:
+            for group in optim.param_groups:
+                group["lr"] = lr_at(step, cfg.train)
         b = sampler.batch(cfg.train.batch_size)
         goal = b.goal.to(dev) if goal_conditioned else None
         with precision_context(dev, prec):
@@ -270,21 +341,59 @@ def train(
             progress(step, cfg.train.steps, values)
         if dist.main and (step % cfg.train.log_every == 0 or step == cfg.train.steps):
             now = time.perf_counter()
-            log.write({"step": step, **values, "steps_per_s": steps_since / max(now - t_last, 1e-9)})
+            log.write({"step": step, **values, "steps_per_s": steps_since / max(now - t_last, 1e-9),
+                       "lr": optim.param_groups[0]["lr"], "elapsed_s": elapsed()})
             t_last, steps_since = now, 0
         if dist.main and (step % cfg.train.val_every == 0 or step == cfg.train.steps):
-            metrics = {f"{val_name}_{k}": v for k, v in evaluate(model, val, dev, prec).items()}
-            log.write({"step": step, **metrics})
-        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
+            metrics = {f"{val_name}_{k}": v for k, v in evaluate(model, val, dev, prec, cfg.train.val_symmetry).items()}
+            record = {"step": step, **metrics, "elapsed_s": elapsed()}
+            if stopping:
+                improved, met = stop.update(step, metrics, condition)
+                if improved:
+                    save_checkpoint(ckpt_dir / _best_name(step), model_payload(step, metrics))
+                if met:
+                    reason = "until"
+                elif patience and stop.bad >= patience:
+                    reason = "patience"
+                record["best_step"] = stop.best_step
+            log.write(record)
+        if dist.main and reason is None and max_minutes and time.perf_counter() - t_start >= 60.0 * max_minutes:
+            reason = "max_minutes"
+        if dist.world > 1 and (stopping or max_minutes):  # rank 0 decides; every process stops alike
+            import torch.distributed as tdist
+
+            flag = torch.tensor([reasons.index(reason)], device=dev if dev.type == "cuda" else "cpu")
+            tdist.broadcast(flag, 0)
+            reason = reasons[int(flag.item())]
+        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or reason is not None:
             checkpoint(step, metrics)
+        if reason is not None:
+            break
+    reason = reason or "steps"
     if dist.main:
-        save_checkpoint(out_dir / "model.pt", {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
-                                               "model": model.state_dict(), "step": cfg.train.steps,
-                                               "metrics": metrics, "precision": prec})
+        if reason != "max_minutes":
+            final = model_payload(cfg.train.steps if not stopping else step, metrics)
+            if stopping and stop.best_step is not None:
+                final = load_checkpoint(ckpt_dir / _best_name(stop.best_step), task or None)
+                final = {k: v for k, v in final.items() if k not in ("format", "taxpose_version", "kind")}
+                best = {"step": stop.best_step, "select": select, "value": stop.best_value, "until": until,
+                        "met_until": stop.best_met, "metrics": final["metrics"], "elapsed_s": final["elapsed_s"],
+                        "stopped": reason, "last_step": step}
+                final.update(best_step=stop.best_step, stopped=reason, last_step=step)
+                with atomic_write(out_dir / "best.json") as tmp:
+                    tmp.write_text(json.dumps(best, indent=1) + "\n")
+                metrics = final["metrics"]
+            save_checkpoint(out_dir / "model.pt", final)
         log.close()
+    if report is not None:
+        report.update(stopped=reason, step=step, best_step=stop.best_step if stopping else None, elapsed_s=elapsed())
     if dist.world > 1:
         _check_replicas_agree(model, dist)
     return metrics
+
+
+def _best_name(step: int | None) -> str:
+    return f"best_{step:06d}.pt" if step is not None else ""
 
 
 def _check_replicas_agree(model, dist: Dist) -> None:

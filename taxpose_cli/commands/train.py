@@ -25,15 +25,31 @@ def train(
     freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
                                           help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
     method: str = typer.Option("taxpose", "--method", help="taxpose, or goal-flow (the Goal Flow baseline)."),
+    until: Optional[str] = typer.Option(None, "--until",
+                                        help="Stop when the validation metrics meet this, e.g. "
+                                             "'val_rot_err_deg<=8 and val_trans_err_m<=0.03' (fit_* without --val)."),
+    patience: int = typer.Option(0, "--patience", help="Stop after N validations without a better --select."),
+    select: Optional[str] = typer.Option(None, "--select",
+                                         help="Metric that ranks validations, lower is better (default "
+                                              "val_rot_err_deg, fit_rot_err_deg without --val)."),
+    max_minutes: float = typer.Option(0.0, "--max-minutes",
+                                      help="End this invocation after M wall-clock minutes with a checkpoint "
+                                           "(--resume continues; 0 = no budget)."),
 ):
     """Train a TAX-Pose model (App. E) on demos stored in HDF5.
 
     Settings come from the dataclass defaults, then the task plugin's defaults, then --config, then
     each --set. Under `torchrun --nproc_per_node N` training is data-parallel.
 
+    With --until or --patience the run stops on validation and model.pt is the best validation's model
+    (first the ones meeting --until, then the lowest --select); best.json records its step.
+
     Example: taxpose train data/ndf/mug_place.h5 -o runs/mug_place --set train.steps=2000
     """
+    import time
     import warnings
+
+    started = time.perf_counter()
 
     from rich.console import Console
 
@@ -43,7 +59,18 @@ def train(
     from taxpose_cli.plugins import find_task
     from taxpose_cli.training import train as run_training
 
+    from taxpose_cli.stopping import metric_names, parse_until
+
     console = Console(stderr=True)
+    known = metric_names("val" if val is not None else "fit")
+    if until is not None:
+        parse_until(until, known)
+    if select is not None and select not in known:
+        raise TaxposeError("--select", f"unknown metric {select!r} (this run logs {', '.join(known)})")
+    if patience < 0:
+        raise TaxposeError("--patience", f"{patience}; expected ≥ 0 (0 = off)")
+    if max_minutes < 0:
+        raise TaxposeError("--max-minutes", f"{max_minutes}; expected > 0 (0 = no budget)")
     ds = Dataset(data)
     task_name = task or ds.info.task
     found = find_task(task_name)
@@ -77,13 +104,26 @@ def train(
     import os
 
     main_process = os.environ.get("RANK", "0") == "0"
+    report: dict = {}
     with ProgressBar(console, enabled=main_process) as progress:
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
                                resume=resume, device=device, precision=precision, progress=progress,
-                               pretrained=pretrained)
+                               pretrained=pretrained, until=until, patience=patience, select=select,
+                               max_minutes=max_minutes, started=started, report=report)
     if not main_process:
         return
+    minutes = report["elapsed_s"] / 60
+    if report["stopped"] == "max_minutes":
+        console.print(f"[yellow]stopped[/yellow] at the {max_minutes:g}-minute budget at step {report['step']} "
+                      f"({minutes:.1f} min in all): {out / 'checkpoints' / 'last.pt'}; --resume continues")
+        return
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if not k.endswith("median"))
+    if report["best_step"] is not None:
+        why = {"until": "--until met", "patience": f"no better {select or known[0]} in {patience} validations",
+               "steps": "all steps done"}[report["stopped"]]
+        console.print(f"[green]done[/green] ({why} at step {report['step']}, {minutes:.1f} min): {out / 'model.pt'} "
+                      f"= best step {report['best_step']}  ({shown})")
+        return
     console.print(f"[green]done[/green]: {out / 'model.pt'}  ({shown})")
 
 
