@@ -26,6 +26,10 @@ SYMMETRIC = ("bowl", "bottle")  # bodies of revolution: a yaw about their axis i
 # demos alone never show a rim tipped. A bowl is never spun ("tilt"); a mug is spun to any heading first, as
 # its yawed anchor always was ("yaw_tilt"). The bottle's side grasp is untried with it.
 TILTED_GRASP = {"bowl": "tilt", "mug": "yaw_tilt"}
+# The Panda hand looks the same turned 180° about its approach axis (robot.py: the hand frame's z), so the
+# validation errors of a grasp model count both as one grasp: that axis in the demo frame (world) is vertical
+# for the rim grasps from above (mug, bowl) and world y for the bottle's side grasp (demos.BOTTLE_APPROACH).
+GRASP_FLIP = {"mug": "flip_z", "bowl": "flip_z", "bottle": "flip_y"}
 
 
 def _defaults(phase: str, obj: str = "mug") -> dict:
@@ -42,12 +46,14 @@ def _defaults(phase: str, obj: str = "mug") -> dict:
     each sample's ground truth is the least rotation that stands it there (``sample.action_symmetry``).
     The bowl's and the mug's grasp models also see their anchor tilted (``sample.anchor_rotation`` "tilt",
     the mug's after a yaw: "yaw_tilt"), the hand's target tilting with it, so that they have seen rims at the
-    leans of the arbitrary poses."""
+    leans of the arbitrary poses. A grasp's validation errors count the hand turned 180° about its approach
+    axis as the same grasp (``train.val_symmetry``, :data:`GRASP_FLIP`)."""
     d = {"sample.num_points": 1024, "sample.action_rotation": "so3", "sample.action_max_angle_deg": 180.0,
          "sample.anchor_rotation": "yaw", "sample.action_max_translation": 0.5,
          "sample.anchor_max_translation": 0.5, "train.lr": 1e-4, "train.batch_size": 8}
     if phase == "grasp":
-        d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True})
+        d.update({"model.weights": "softmax", "model.weight_temperature": 0.1, "sample.occlude_anchor": True,
+                  "train.val_symmetry": GRASP_FLIP[obj]})
         if obj in TILTED_GRASP:
             d.update({"sample.anchor_rotation": TILTED_GRASP[obj], "sample.anchor_max_angle_deg": 75.0})
         elif obj in SYMMETRIC:

@@ -1,0 +1,331 @@
+"""Stopping on validation (--until, --patience, --select), --max-minutes, resumable stopping state, the LR
+schedule and the symmetric grasp error, through the real CLI on tiny settings."""
+
+from __future__ import annotations
+
+import json
+import re
+import math
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from taxpose_cli import se3
+from taxpose_cli.cli import app
+from taxpose_cli.config import Config, apply_overrides
+from taxpose_cli.errors import TaxposeError
+from taxpose_cli.stopping import StopState, lr_at, metric_names, parse_until
+from conftest import TINY
+
+runner = CliRunner()
+
+
+def sets(*items):
+    return [x for item in items for x in ("--set", item)]
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def records(run):
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+
+
+def vals(run):
+    return [r for r in records(run) if "fit_rot_err_deg" in r]
+
+
+# every step validated, a checkpoint every 3 steps: kills between checkpoints lose work that must be redone alike
+EVERY = sets(*TINY, "train.val_every=1", "train.checkpoint_every=3", "train.steps=12")
+
+
+# -- the expression language ----------------------------------------------------------------------
+
+def test_until_expressions_parse_and_evaluate():
+    known = metric_names("val")
+    c = parse_until("val_rot_err_deg<=8 and val_trans_err_m<=0.03", known)
+    assert c.names == {"val_rot_err_deg", "val_trans_err_m"}
+    assert c({"val_rot_err_deg": 8.0, "val_trans_err_m": 0.03})
+    assert not c({"val_rot_err_deg": 8.01, "val_trans_err_m": 0.01})
+    c = parse_until("(val_rot_err_deg < 5 or 0.01 > val_trans_err_m) and val_rot_err_deg_median >= -1", known)
+    assert c({"val_rot_err_deg": 9, "val_trans_err_m": 0.005, "val_rot_err_deg_median": 0})
+    assert not c({"val_rot_err_deg": 9, "val_trans_err_m": 0.02, "val_rot_err_deg_median": 0})
+    for bad, message in (("val_rot_err_deg <", "not an expression"), ("val_rot_err_deg == 3", "not allowed"),
+                         ("val_rot_err_deg < val_trans_err_m", "compare a metric name with a number"),
+                         ("not val_rot_err_deg < 3", "not allowed"), ("1 < val_rot_err_deg < 3", "not allowed"),
+                         ("val_rot_err_deg < 3 and open('x')", "not allowed"),
+                         ("val_rot_err_deg < inf", "compare a metric name with a number"), ("val_rot_err_deg < 1e999", "finite"),
+                         ("val_rot_err < 3", "unknown metric 'val_rot_err'")):
+        with pytest.raises(TaxposeError, match=re.escape(message)):
+            parse_until(bad, known)
+
+
+def test_stop_state_ranks_meeting_the_bar_first_then_the_select_metric():
+    c = parse_until("fit_trans_err_m <= 0.1", metric_names("fit"))
+    s = StopState("fit_rot_err_deg", c.text)
+    m = lambda r, t: {"fit_rot_err_deg": r, "fit_trans_err_m": t}  # noqa: E731
+    assert s.update(1, m(10, 0.5), c) == (True, False)
+    assert s.update(2, m(5, 0.5), c) == (True, False)
+    assert s.update(3, m(20, 0.05), c) == (True, True)  # worse rotation but meets the bar: better
+    assert s.update(4, m(4, 0.5), c) == (False, False) and s.bad == 1
+    assert StopState.from_state(s.state_dict()).state_dict() == s.state_dict()
+    assert s.best_step == 3
+
+
+# -- the CLI ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("args, message", [
+    (["--until", "val_rot_err_deg<=8"], "unknown metric 'val_rot_err_deg' (this run logs fit_rot_err_deg"),
+    (["--until", "fit_rot_err_deg<=8 and __import__('os')"], "is not allowed"),
+    (["--until", "fit_rot_err_deg<="], "is not an expression"),
+    (["--select", "loss"], "--select: unknown metric 'loss'"),
+    (["--patience", "-1"], "--patience: -1"),
+])
+def test_bad_stopping_options_are_one_line_errors_before_training(tmp_path, tiny_dataset, args, message):
+    result = invoke("train", tiny_dataset, "-o", tmp_path / "r", *EVERY, *args)
+    assert result.exit_code == 2, result.output
+    assert message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()  # nothing trained, nothing written
+
+
+def test_patience_stops_and_model_pt_is_the_best_validation(tmp_path, tiny_dataset):
+    run = tmp_path / "p"
+    result = invoke("train", tiny_dataset, "-o", run, *EVERY, "--patience", "2")
+    assert result.exit_code == 0, result.output
+    v = vals(run)
+    rot = [r["fit_rot_err_deg"] for r in v]
+    # the decisions re-derived from the logged metrics: stop at the first run of 2 non-improving validations
+    best, bad, stop_at = 0, 0, None
+    for i in range(1, len(rot)):
+        if rot[i] < rot[best]:
+            best, bad = i, 0
+        else:
+            bad += 1
+        if bad == 2:
+            stop_at = i
+            break
+    assert stop_at is not None and stop_at + 1 < 12, rot  # it did stop early on these settings
+    assert len(v) == stop_at + 1 and v[-1]["step"] == stop_at + 1
+    info = json.loads((run / "best.json").read_text())
+    assert info["step"] == best + 1 and info["stopped"] == "patience" and info["last_step"] == stop_at + 1
+    assert info["value"] == rot[best] and info["metrics"]["fit_rot_err_deg"] == rot[best]
+    model = torch.load(run / "model.pt", weights_only=True)
+    assert model["step"] == best + 1 and model["best_step"] == best + 1 and model["stopped"] == "patience"
+    kept = torch.load(run / "checkpoints" / f"best_{best + 1:06d}.pt", weights_only=True)
+    last = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert last["step"] == stop_at + 1  # a checkpoint at the stop
+    assert all(torch.equal(model["model"][k], kept["model"][k]) for k in kept["model"])
+    if best + 1 != stop_at + 1:
+        assert any(not torch.equal(model["model"][k], last["model"][k]) for k in last["model"])
+    assert f"best step {best + 1}" in " ".join(result.output.split())
+    # every record carries the run's clock, increasing
+    t = [r["elapsed_s"] for r in records(run)]
+    assert all(b >= a for a, b in zip(t, t[1:])) and t[0] > 0
+
+
+def test_until_stops_at_the_first_validation_meeting_the_bar(tmp_path, tiny_dataset):
+    ref = tmp_path / "ref"
+    assert invoke("train", tiny_dataset, "-o", ref, *EVERY).exit_code == 0
+    rot = [r["fit_rot_err_deg"] for r in vals(ref)]
+    # a bar the untouched run first meets at some step k > 1 (the median of the later values)
+    bar = sorted(rot[1:])[len(rot[1:]) // 2]
+    k = next(i for i, r in enumerate(rot) if r <= bar)
+    run = tmp_path / "u"
+    result = invoke("train", tiny_dataset, "-o", run, *EVERY, "--until", f"fit_rot_err_deg <= {bar!r}")
+    assert result.exit_code == 0, result.output
+    assert [r["fit_rot_err_deg"] for r in vals(run)] == rot[:k + 1]
+    info = json.loads((run / "best.json").read_text())
+    assert info == {**info, "step": k + 1, "met_until": True, "stopped": "until", "last_step": k + 1}
+    assert "--until met" in " ".join(result.output.split())
+
+
+def _kill_after(monkeypatch, n_checkpoints):
+    """Make the training loop raise right after its n-th checkpoint write: a killed run."""
+    from taxpose_cli import training
+
+    real, count = training.save_checkpoint, {"n": 0}
+
+    def save(path, payload, *a, **k):
+        out = real(path, payload, *a, **k)
+        if path.name == "last.pt":
+            count["n"] += 1
+            if count["n"] == n_checkpoints:
+                raise RuntimeError("killed")
+        return out
+
+    monkeypatch.setattr(training, "save_checkpoint", save)
+    return lambda: monkeypatch.setattr(training, "save_checkpoint", real)
+
+
+@pytest.mark.parametrize("stop_args", [["--patience", "3"], ["--until", "fit_rot_err_deg <= {bar}"]])
+def test_a_killed_run_resumes_to_the_same_decisions(tmp_path, tiny_dataset, monkeypatch, stop_args):
+    ref = tmp_path / "ref"
+    assert invoke("train", tiny_dataset, "-o", ref, *EVERY, "--patience", "0").exit_code == 0
+    rot = [r["fit_rot_err_deg"] for r in vals(ref)]
+    # a bar first met after the first checkpoint (step 3): a new lowest error at a step ≥ 4
+    bar = next(r for j, r in enumerate(rot) if j >= 3 and r < min(rot[:j]))
+    stop_args = [a.format(bar=repr(bar)) for a in stop_args]
+    whole = tmp_path / "whole"
+    assert invoke("train", tiny_dataset, "-o", whole, *EVERY, *stop_args).exit_code == 0
+    # killed after its first checkpoint (step 3): the validations of steps 4.. are lost, then redone
+    cut = tmp_path / "cut"
+    restore = _kill_after(monkeypatch, 1)
+    killed = invoke("train", tiny_dataset, "-o", cut, *EVERY, *stop_args)
+    restore()
+    assert str(killed.exception) == "killed"
+    assert torch.load(cut / "checkpoints" / "last.pt", weights_only=True)["step"] == 3
+    result = invoke("train", tiny_dataset, "-o", cut, "--resume", *EVERY, *stop_args)
+    assert result.exit_code == 0, result.output
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("elapsed_s", "steps_per_s")} for r in rs]  # noqa
+    assert strip(records(cut)) == strip(records(whole))
+    a, b = (json.loads((r / "best.json").read_text()) for r in (whole, cut))
+    assert {k: v for k, v in a.items() if k != "elapsed_s"} == {k: v for k, v in b.items() if k != "elapsed_s"}
+    ma, mb = (torch.load(r / "model.pt", weights_only=True) for r in (whole, cut))
+    assert ma["step"] == mb["step"] and all(torch.equal(ma["model"][k], mb["model"][k]) for k in ma["model"])
+    assert sorted(p.name for p in (cut / "checkpoints").glob("best_*")) == [f"best_{a['step']:06d}.pt"]
+
+
+def test_resume_with_other_stopping_criteria_is_refused(tmp_path, tiny_dataset):
+    run = tmp_path / "r"
+    short = sets(*TINY, "train.val_every=1", "train.checkpoint_every=2", "train.steps=2")
+    assert invoke("train", tiny_dataset, "-o", run, *short, "--until", "fit_rot_err_deg<=0.001").exit_code == 0
+    result = invoke("train", tiny_dataset, "-o", run, "--resume", *short, "--until", "fit_rot_err_deg<=5")
+    assert result.exit_code == 2 and "cannot resume with other --select/--until" in result.output
+
+
+def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_dataset, monkeypatch):
+    """A budget stop writes a checkpoint and no model.pt; --resume finishes the run with the weights, metrics
+    and elapsed clock of an uninterrupted one."""
+    from taxpose_cli import training
+
+    common = sets(*TINY, "train.val_every=2", "train.checkpoint_every=100", "train.steps=6")
+    whole = tmp_path / "whole"
+    assert invoke("train", tiny_dataset, "-o", whole, *common).exit_code == 0
+    # a fake clock for the training loop only: each reading is 10 s later, so a 1-minute budget ends the
+    # run after a known number of readings, whatever this machine's speed
+    clock = {"t": 0.0}
+
+    def tick():
+        clock["t"] += 10.0
+        return clock["t"]
+
+    monkeypatch.setattr(training.time, "perf_counter", tick)
+    run = tmp_path / "b"
+    result = invoke("train", tiny_dataset, "-o", run, *common, "--max-minutes", "1")
+    monkeypatch.undo()
+    assert result.exit_code == 0, result.output
+    assert "budget" in " ".join(result.output.split()) and "--resume continues" in " ".join(result.output.split())
+    assert not (run / "model.pt").exists()
+    stopped = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert 1 <= stopped["step"] < 6 and stopped["elapsed_s"] >= 60.0
+    result = invoke("train", tiny_dataset, "-o", run, "--resume", *common)
+    assert result.exit_code == 0, result.output
+    a, b = (torch.load(r / "model.pt", weights_only=True) for r in (whole, run))
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("elapsed_s", "steps_per_s")} for r in rs]  # noqa
+    assert strip(records(run)) == strip(records(whole))
+    after = [r["elapsed_s"] for r in records(run) if r["step"] > stopped["step"]]
+    assert min(after) >= stopped["elapsed_s"]  # the clock carries on from the budget stop
+
+
+def test_bad_max_minutes():
+    result = invoke("train", "nothing.h5", "-o", "x", "--max-minutes", "-1")
+    assert result.exit_code == 2 and "--max-minutes" in result.output
+
+
+# -- the LR schedule -------------------------------------------------------------------------------
+
+def _train_cfg(**kw):
+    return apply_overrides(Config(), {f"train.{k}": v for k, v in kw.items()}).train
+
+
+def test_lr_schedules():
+    c = _train_cfg(steps=100, lr=1e-3)
+    assert all(lr_at(s, c) == 1e-3 for s in (1, 50, 100))
+    c = _train_cfg(steps=100, lr=1e-3, lr_schedule="cosine", warmup_steps=10, min_lr=1e-5)
+    assert lr_at(5, c) == pytest.approx(5e-4) and lr_at(10, c) == pytest.approx(1e-3)
+    assert lr_at(55, c) == pytest.approx(1e-5 + (1e-3 - 1e-5) / 2) and lr_at(100, c) == pytest.approx(1e-5)
+    c = _train_cfg(steps=100, lr=1e-3, lr_schedule="onecycle")
+    assert lr_at(0, c) == pytest.approx(1e-3 / 25) and lr_at(30, c) == pytest.approx(1e-3)
+    assert lr_at(100, c) == pytest.approx(0.0, abs=1e-12) and lr_at(15, c) < lr_at(29, c)
+    for bad, message in (({"lr_schedule": "step"}, "train.lr_schedule"), ({"min_lr": 1.0}, "train.min_lr"),
+                         ({"warmup_steps": -1}, "train.warmup_steps"), ({"grad_clip": -1.0}, "train.grad_clip"),
+                         ({"val_symmetry": "flip_w"}, "train.val_symmetry")):
+        with pytest.raises(TaxposeError, match=re.escape(message)):
+            _train_cfg(**bad)
+
+
+def test_a_cosine_run_logs_its_rates_and_resumes_exactly(tmp_path, tiny_dataset, monkeypatch):
+    common = sets(*TINY, "train.checkpoint_every=2", "train.val_every=2", "train.lr=0.001",
+                  "train.lr_schedule=cosine", "train.warmup_steps=2", "train.grad_clip=1.0")
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "a", *common, *sets("train.steps=6")).exit_code == 0
+    lrs = [r["lr"] for r in records(tmp_path / "a") if "lr" in r]
+    expected = [lr_at(s, _train_cfg(steps=6, lr=1e-3, lr_schedule="cosine", warmup_steps=2)) for s in range(1, 7)]
+    assert lrs == pytest.approx(expected) and lrs[1] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(0.0)
+    restore = _kill_after(monkeypatch, 2)  # killed after the step-4 checkpoint
+    killed = invoke("train", tiny_dataset, "-o", tmp_path / "b", *common, *sets("train.steps=6"))
+    restore()
+    assert str(killed.exception) == "killed" and not (tmp_path / "b" / "model.pt").exists()
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "b", "--resume", *common,
+                  *sets("train.steps=6")).exit_code == 0
+    a, b = (torch.load(tmp_path / r / "model.pt", weights_only=True)["model"] for r in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # and the schedule does something: a constant rate gives other weights
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "c", *common, *sets("train.steps=6",
+                  "train.lr_schedule=constant", "train.warmup_steps=0")).exit_code == 0
+    c = torch.load(tmp_path / "c" / "model.pt", weights_only=True)["model"]
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+# -- the symmetric grasp error ---------------------------------------------------------------------
+
+def _rot(axis, deg):
+    axis = torch.tensor([axis], dtype=torch.float64)
+    return se3.axis_angle_to_matrix(axis / axis.norm(),
+                                    torch.tensor([math.radians(deg)], dtype=torch.float64))
+
+
+def test_the_flip_about_the_approach_axis_counts_as_the_same_grasp():
+    from taxpose_cli.training import pose_errors
+
+    # T_α: a known rotation and shift; the ground truth T_gt = T_β · T_α⁻¹ (T_demo = I)
+    T_alpha = se3.make_transform(_rot([1.0, 2.0, 0.5], 70.0), torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64))
+    T_beta = se3.make_transform(_rot([0.0, 0.0, 1.0], 30.0), torch.tensor([[0.0, 0.4, 0.0]], dtype=torch.float64))
+    T_gt = T_beta @ se3.invert(T_alpha)
+    # the prediction that puts the action turned 180° about its demo z (through its centroid, the origin)
+    F = se3.make_transform(_rot([0.0, 0.0, 1.0], 180.0), torch.zeros(1, 3, dtype=torch.float64))
+    flipped = T_beta @ F @ se3.invert(T_alpha)
+    rot, trans = pose_errors(flipped, T_gt)
+    assert rot.item() == pytest.approx(180.0, abs=1e-6)
+    rot, trans = pose_errors(flipped, T_gt, T_alpha, "flip_z")
+    assert rot.item() == pytest.approx(0.0, abs=1e-5) and trans.item() == pytest.approx(0.0, abs=1e-9)
+    # about another axis it is no twin; a prediction near the ground truth itself keeps its own error
+    assert pose_errors(flipped, T_gt, T_alpha, "flip_x")[0].item() == pytest.approx(180.0, abs=1e-5)
+    near = T_beta @ se3.make_transform(_rot([0.0, 0.0, 1.0], 10.0), torch.zeros(1, 3, dtype=torch.float64)) \
+        @ se3.invert(T_alpha)
+    assert pose_errors(near, T_gt, T_alpha, "flip_z")[0].item() == pytest.approx(10.0, abs=1e-6)
+    # the flipped twin 10° off: 10°
+    off = T_beta @ F @ se3.make_transform(_rot([0.0, 0.0, 1.0], 10.0), torch.zeros(1, 3, dtype=torch.float64)) \
+        @ se3.invert(T_alpha)
+    assert pose_errors(off, T_gt, T_alpha, "flip_z")[0].item() == pytest.approx(10.0, abs=1e-6)
+
+
+def test_the_ndf_grasp_tasks_default_to_the_flip_and_the_sampler_gives_T_alpha():
+    import taxpose_ndf
+
+    from taxpose_cli.samples import PairSampler
+    from conftest import make_demo
+    import numpy as np
+
+    tasks = {t.name: t for t in taxpose_ndf.plugin.tasks}
+    assert tasks["ndf.mug_grasp"].train_defaults["train.val_symmetry"] == "flip_z"
+    assert tasks["ndf.bowl_grasp"].train_defaults["train.val_symmetry"] == "flip_z"
+    assert tasks["ndf.bottle_grasp"].train_defaults["train.val_symmetry"] == "flip_y"
+    assert "train.val_symmetry" not in tasks["ndf.mug_place"].train_defaults
+    cfg = apply_overrides(Config(), {"sample.num_points": 64, "sample.anchor_rotation": "none",
+                                     "sample.anchor_max_translation": 0.0})
+    b = PairSampler([make_demo(np.random.default_rng(0))], cfg.sample, seed=3).batch(4)
+    # with T_β = I and T_demo = I the ground truth is T_α⁻¹
+    assert torch.allclose(b.T_gt.double(), se3.invert(b.T_alpha), atol=1e-5)
