@@ -1,11 +1,13 @@
 """Validation curves of several training runs side by side (e.g. with and without pretraining, Table 7).
 
 Reads each run's ``metrics.jsonl`` (``taxpose train -o RUN``), draws its validation rotation and
-translation errors against training steps into one PNG, and prints a Markdown table of the errors at the
+translation errors against training steps (or, ``--x time``, against the wall-clock minutes since the run
+started: its records' ``elapsed_s``) into one PNG, and prints a Markdown table of the errors at the
 validation steps the runs share (optionally written as JSON). A benchmark helper, not a subcommand::
 
     python -m taxpose_cli.curves "no pretraining=runs/mug_place" "pretrained=runs/mug_place_pre" \\
         -o docs/place_curves.png --json results/place_curves.json --max-step 1000
+    python -m taxpose_cli.curves "old recipe=runs/mug_place" "new recipe=runs/mug_place_fast" --x time -o t.png
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ def read_curves(run: Path, max_step: int | None = None) -> dict[str, dict[int, f
     if not path.exists():
         raise TaxposeError(path, "no such metrics file (is it a `taxpose train` run directory?)")
     curves: dict[str, dict[int, float]] = {key: {} for key, _, _ in METRICS}
+    elapsed: dict[int, float] = {}
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
             continue
@@ -41,19 +44,38 @@ def read_curves(run: Path, max_step: int | None = None) -> dict[str, dict[int, f
             value = record.get(key, record.get(key.replace("val_", "fit_")))
             if value is not None:
                 curves[key][step] = float(value)
+                if "elapsed_s" in record:
+                    elapsed[step] = float(record["elapsed_s"])
     if not curves[METRICS[0][0]]:
         raise TaxposeError(path, "no validation lines (val_rot_err_deg) in it")
+    if elapsed:
+        curves[ELAPSED] = elapsed
     return curves
 
 
+ELAPSED = "elapsed_s"  # {step: seconds since the run started} of the validation lines that have it
+
+
 def shared_table(runs: dict[str, dict[str, dict[int, float]]]) -> dict:
-    """The errors of every run at the validation steps all runs have: {"steps": [...], label: {metric: [...]}}."""
+    """The errors of every run at the validation steps all runs have: {"steps": [...], label: {metric: [...]}}
+    (and each run's "elapsed_min" there, where its lines have the clock)."""
     steps = sorted(set.intersection(*(set(c[METRICS[0][0]]) for c in runs.values())))
-    return {"steps": steps, **{label: {key: [c[key][s] for s in steps] for key, _, _ in METRICS}
-                               for label, c in runs.items()}}
+    table: dict = {"steps": steps}
+    for label, c in runs.items():
+        table[label] = {key: [c[key][s] for s in steps] for key, _, _ in METRICS}
+        if all(s in c.get(ELAPSED, {}) for s in steps):
+            table[label]["elapsed_min"] = [c[ELAPSED][s] / 60 for s in steps]
+    return table
 
 
-def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | None = None) -> None:
+def check_time_axis(runs: dict[str, dict[str, dict[int, float]]], paths: dict[str, str]) -> None:
+    for label, c in runs.items():
+        if set(c.get(ELAPSED, {})) != set(c[METRICS[0][0]]):
+            raise TaxposeError(paths[label], "--x time: its validation lines lack elapsed_s (a run from before "
+                                             "the clock was logged)")
+
+
+def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | None = None, x: str = "step") -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import FormatStrFormatter
@@ -64,8 +86,9 @@ def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | N
         ax = fig.add_subplot(1, len(METRICS), i + 1)
         for name, curves in runs.items():
             steps = sorted(curves[key])
-            ax.plot(steps, [curves[key][s] * scale for s in steps], marker="o", markersize=3, label=name)
-        ax.set_xlabel("training step")
+            xs = [curves[ELAPSED][s] / 60 for s in steps] if x == "time" else steps
+            ax.plot(xs, [curves[key][s] * scale for s in steps], marker="o", markersize=3, label=name)
+        ax.set_xlabel("wall-clock minutes since the run started" if x == "time" else "training step")
         ax.set_ylabel(label)
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
@@ -97,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the shared-step table as JSON")
     parser.add_argument("--max-step", type=int, help="ignore validations after this step")
     parser.add_argument("--title")
+    parser.add_argument("--x", choices=("step", "time"), default="step",
+                        help="x axis: training steps, or wall-clock minutes (the runs' elapsed_s)")
     args = parser.parse_args(argv)
     try:
         runs, paths = {}, {}
@@ -105,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
             if not sep or not label or not run:
                 raise TaxposeError(item, "expected LABEL=RUN_DIR")
             runs[label], paths[label] = read_curves(Path(run), args.max_step), run
+        if args.x == "time":
+            check_time_axis(runs, paths)
         table = shared_table(runs)
-        draw(runs, args.out, args.title)
+        draw(runs, args.out, args.title, args.x)
         if args.json:
             with atomic_write(args.json) as tmp:
                 tmp.write_text(json.dumps({"runs": paths, **table}, indent=1) + "\n")

@@ -38,3 +38,38 @@ def test_max_step_and_bad_runs(tmp_path, capsys):
     assert curves.main([str(tmp_path / "a"), "-o", str(tmp_path / "c.png")]) == 2
     assert "expected LABEL=RUN_DIR" in capsys.readouterr().err
     assert not (tmp_path / "c.png").exists()
+
+
+def test_time_axis_draws_error_against_minutes_of_several_runs(tmp_path, capsys, monkeypatch):
+    for name, rate in (("old", 30.0), ("new", 10.0)):
+        (tmp_path / name).mkdir()
+        lines = [{"step": s, "val_rot_err_deg": 100.0 / s, "val_trans_err_m": 0.1 / s, "elapsed_s": rate * s}
+                 for s in (250, 500, 750)]
+        (tmp_path / name / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    drawn = {}
+    real = curves.draw
+
+    def spy(runs, out, title=None, x="step"):
+        from matplotlib.axes import Axes
+
+        plotted = []
+        orig = Axes.plot
+        monkeypatch.setattr(Axes, "plot", lambda self, xs, ys, **k: plotted.append((k["label"], list(xs)))
+                            or orig(self, xs, ys, **k))
+        real(runs, out, title, x)
+        drawn["x"] = plotted
+
+    monkeypatch.setattr(curves, "draw", spy)
+    code = curves.main([f"old={tmp_path / 'old'}", f"new={tmp_path / 'new'}", "--x", "time",
+                        "-o", str(tmp_path / "t.png"), "--json", str(tmp_path / "t.json")])
+    assert code == 0
+    assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # both runs, both panels, x in minutes: 250 steps at 10 s/step = 41.7 min
+    assert ("new", [250 * 10 / 60, 500 * 10 / 60, 750 * 10 / 60]) in drawn["x"]
+    assert ("old", [250 * 30 / 60, 500 * 30 / 60, 750 * 30 / 60]) in drawn["x"] and len(drawn["x"]) == 4
+    table = json.loads((tmp_path / "t.json").read_text())
+    assert table["new"]["elapsed_min"][0] == 250 * 10 / 60
+    # a run without the clock cannot be drawn against time
+    _run(tmp_path / "noclock", [(250, 90.0, 0.3)])
+    assert curves.main([f"a={tmp_path / 'noclock'}", "--x", "time", "-o", str(tmp_path / "u.png")]) == 2
+    assert "lack elapsed_s" in capsys.readouterr().err

@@ -329,3 +329,34 @@ def test_the_ndf_grasp_tasks_default_to_the_flip_and_the_sampler_gives_T_alpha()
     b = PairSampler([make_demo(np.random.default_rng(0))], cfg.sample, seed=3).batch(4)
     # with T_β = I and T_demo = I the ground truth is T_α⁻¹
     assert torch.allclose(b.T_gt.double(), se3.invert(b.T_alpha), atol=1e-5)
+
+
+@pytest.mark.parametrize("obj, anchor", [("mug", "rack"), ("bottle", "slab")])
+def test_the_grasp_demos_gripper_cloud_is_its_own_twin_under_the_tasks_flip(obj, anchor, tmp_path_factory,
+                                                                             monkeypatch):
+    """The axis of each grasp task's train.val_symmetry is the hand's approach axis in its demos: the gripper's
+    cloud (centred) turned 180° about it lies on itself, closer than turned about either other axis."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    import taxpose_ndf
+    from taxpose_ndf.demos import demo_seed, make_demo
+    from taxpose_ndf.objects import ObjectLibrary
+    from taxpose_ndf.scene import Scene
+
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+    scene = Scene(anchor, 320, 240)
+    try:
+        demo = next(d for a in range(5) for d, _ in [make_demo(scene, ObjectLibrary(obj), "grasp",
+                                                               demo_seed(1, 0, a))] if d is not None)
+    finally:
+        scene.close()
+    g = demo.action_points.astype(np.float64)
+    g -= g.mean(0)
+    gap = {}
+    for axis in "xyz":
+        flipped = g * np.array([1.0 if a == axis else -1.0 for a in "xyz"])  # the half turn about that axis
+        gap[f"flip_{axis}"] = float(np.mean(cKDTree(g).query(flipped)[0]))
+    chosen = {t.name: t for t in taxpose_ndf.plugin.tasks}[f"ndf.{obj}_grasp"].train_defaults["train.val_symmetry"]
+    assert min(gap, key=gap.get) == chosen, gap
+    assert gap[chosen] < 0.005 and all(gap[chosen] < 0.7 * v for k, v in gap.items() if k != chosen), gap
