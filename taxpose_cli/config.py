@@ -94,6 +94,7 @@ class TrainConfig:
     val_every: int = 500  # steps between validations
     val_samples: int = 32  # validation pairs (fixed random transforms of the held-out demos)
     log_every: int = 10  # steps between metric lines
+    prefetch: bool = False  # build the next batch in a background thread during the step (the same batches)
     freeze_embedding: bool = False  # keep both DGCNNs fixed (Table 6 "no fine-tuning"; use with pretrained ones)
     # validation errors: "flip_x|y|z": the action looks the same turned 180° about that axis of its demo frame
     # through its centroid (the Panda hand about its approach axis), so a prediction is scored against the

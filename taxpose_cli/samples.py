@@ -164,3 +164,40 @@ class PairSampler:
     def load_state_dict(self, state: dict) -> None:
         self.rng.bit_generator.state = state["numpy"]
         self.gen.set_state(state["torch"])
+
+
+class Prefetcher:
+    """The batches of ``sampler.batch(size)``, the next one built in a background thread while the caller
+    trains on the current one (``enabled``; else built on demand).
+
+    Only the thread draws from the sampler, in order, so the batches are the same, in the same order, as
+    without it. :meth:`state_dict` is the sampler's state right after the last batch handed out (the
+    thread's own draw is ahead of it), so a checkpoint resumes the stream exactly where training stood.
+    """
+
+    def __init__(self, sampler: PairSampler, size: int, enabled: bool = True):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.sampler, self.size = sampler, size
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="taxpose-prefetch") if enabled else None
+        self.pending = None
+        self.state = sampler.state_dict()
+
+    def _draw(self) -> tuple[Batch, dict]:
+        batch = self.sampler.batch(self.size)
+        return batch, self.sampler.state_dict()
+
+    def next(self) -> Batch:
+        if self.pool is None:
+            return self.sampler.batch(self.size)
+        batch, self.state = (self.pending or self.pool.submit(self._draw)).result()
+        self.pending = self.pool.submit(self._draw)
+        return batch
+
+    def state_dict(self) -> dict:
+        return self.sampler.state_dict() if self.pool is None else self.state
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None

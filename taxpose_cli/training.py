@@ -29,7 +29,7 @@ from taxpose_cli.config import Config, from_dict, to_toml
 from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_cli.model import build_network, network_loss, num_goals
 from taxpose_cli.model.taxpose import precision_context
-from taxpose_cli.samples import PairSampler, flipped_ground_truth
+from taxpose_cli.samples import PairSampler, Prefetcher, flipped_ground_truth
 from taxpose_cli.stopping import StopState, lr_at, metric_names, parse_until
 
 
@@ -281,12 +281,12 @@ def train(
         log = MetricsLog(out_dir / "metrics.jsonl", start_step if resume else None)
 
     def checkpoint(step: int, metrics: dict) -> None:
-        states = [sampler.state_dict()]
+        states = [feed.state_dict()]
         if dist.world > 1:
             import torch.distributed as tdist
 
             states = [None] * dist.world
-            tdist.all_gather_object(states, sampler.state_dict())
+            tdist.all_gather_object(states, feed.state_dict())
         if not dist.main:
             return
         payload = {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
@@ -318,11 +318,13 @@ def train(
     reasons = (None, "until", "patience", "max_minutes")
     reason, step = None, start_step
     t_last, steps_since = time.perf_counter(), 0
+    # the batches in a background thread (train.prefetch); if the loop raises, the idle thread ends with `feed`
+    feed = Prefetcher(sampler, cfg.train.batch_size, cfg.train.prefetch and start_step < cfg.train.steps)
     for step in range(start_step + 1, cfg.train.steps + 1):
         if scheduled:
             for group in optim.param_groups:
                 group["lr"] = lr_at(step, cfg.train)
-        b = sampler.batch(cfg.train.batch_size)
+        b = feed.next()
         goal = b.goal.to(dev) if goal_conditioned else None
         with precision_context(dev, prec):
             pred = net(b.P_a.to(dev), b.P_b.to(dev), goal)
@@ -369,6 +371,7 @@ def train(
             checkpoint(step, metrics)
         if reason is not None:
             break
+    feed.close()
     reason = reason or "steps"
     if dist.main:
         if reason != "max_minutes":

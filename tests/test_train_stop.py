@@ -360,3 +360,44 @@ def test_the_grasp_demos_gripper_cloud_is_its_own_twin_under_the_tasks_flip(obj,
     chosen = {t.name: t for t in taxpose_ndf.plugin.tasks}[f"ndf.{obj}_grasp"].train_defaults["train.val_symmetry"]
     assert min(gap, key=gap.get) == chosen, gap
     assert gap[chosen] < 0.005 and all(gap[chosen] < 0.7 * v for k, v in gap.items() if k != chosen), gap
+
+
+# -- sample preparation overlapped with the step ------------------------------------------------------
+
+def test_the_prefetcher_hands_out_the_samplers_batches_and_states():
+    import numpy as np
+
+    from taxpose_cli.samples import PairSampler, Prefetcher
+    from conftest import make_demo
+
+    cfg = apply_overrides(Config(), {"sample.num_points": 64, "sample.occlude_action": True}).sample
+    demos = [make_demo(np.random.default_rng(i), i) for i in range(2)]
+    plain, ahead = PairSampler(demos, cfg, seed=5), PairSampler(demos, cfg, seed=5)
+    feed = Prefetcher(ahead, 3)
+    for _ in range(4):
+        want = plain.batch(3)
+        got = feed.next()
+        assert all(torch.equal(a, b) for a, b in zip(want, got))
+        # the state to checkpoint is the plain sampler's after the same batch, though the thread is ahead
+        state = feed.state_dict()
+        assert state["numpy"] == plain.state_dict()["numpy"] and torch.equal(state["torch"], plain.gen.get_state())
+    feed.close()
+    assert ahead.state_dict()["numpy"] != plain.state_dict()["numpy"]  # it had drawn one batch ahead
+
+
+def test_prefetch_trains_the_same_model_and_resumes_exactly(tmp_path, tiny_dataset, monkeypatch):
+    common = sets(*TINY, "train.checkpoint_every=2", "train.val_every=2", "train.steps=6")
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "a", *common).exit_code == 0
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "b", *common, *sets("train.prefetch=true")).exit_code == 0
+    restore = _kill_after(monkeypatch, 2)  # killed after the step-4 checkpoint, the thread a batch ahead
+    killed = invoke("train", tiny_dataset, "-o", tmp_path / "c", *common, *sets("train.prefetch=true"))
+    restore()
+    assert str(killed.exception) == "killed"
+    assert invoke("train", tiny_dataset, "-o", tmp_path / "c", "--resume", *common,
+                  *sets("train.prefetch=true")).exit_code == 0
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("elapsed_s", "steps_per_s")} for r in rs]  # noqa
+    a = torch.load(tmp_path / "a" / "model.pt", weights_only=True)["model"]
+    for run in ("b", "c"):
+        m = torch.load(tmp_path / run / "model.pt", weights_only=True)["model"]
+        assert all(torch.equal(a[k], m[k]) for k in a), run
+        assert strip(records(tmp_path / run)) == strip(records(tmp_path / "a")), run
