@@ -401,3 +401,23 @@ def test_prefetch_trains_the_same_model_and_resumes_exactly(tmp_path, tiny_datas
         m = torch.load(tmp_path / run / "model.pt", weights_only=True)["model"]
         assert all(torch.equal(a[k], m[k]) for k in a), run
         assert strip(records(tmp_path / run)) == strip(records(tmp_path / "a")), run
+
+
+def test_data_parallel_ranks_stop_together(tmp_path, tiny_dataset):
+    """Under torchrun rank 0 validates and decides; every process must stop at its step (else the next
+    collective would hang or the replicas disagree)."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29547",
+           "-m", "taxpose_cli", "train", str(tiny_dataset), "-o", str(out), "--patience", "1"]
+    for item in (*TINY, "train.steps=10", "train.val_every=1", "train.checkpoint_every=4"):
+        cmd += ["--set", item]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    info = json.loads((out / "best.json").read_text())
+    assert info["stopped"] == "patience" and info["last_step"] < 10
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["step"] == info["last_step"] and len(ckpt["sampler_states"]) == 2
