@@ -3,12 +3,14 @@
 A run directory holds::
 
     config.toml        the resolved settings (loadable with --config)
-    metrics.jsonl      one JSON object per logged step and per validation
-    checkpoints/       step_000500.pt, ... and last.pt (written atomically)
-    model.pt           the final model (no optimiser state)
+    metrics.jsonl      one JSON object per logged step and per validation, each with elapsed_s
+    checkpoints/       step_000500.pt, ... and last.pt (written atomically); best_000250.pt when stopping
+    model.pt           the final model (no optimiser state); when stopping on validation, the best one
+    best.json          when stopping on validation: the best validation's step, metrics and why the run ended
 
-``resume=True`` loads ``checkpoints/last.pt``: model, optimiser, step and the sample stream's RNG
-state of every process, so a killed run continues exactly where its last checkpoint stood.
+``resume=True`` loads ``checkpoints/last.pt``: model, optimiser, step, the sample stream's RNG state of
+every process, the run's elapsed wall-clock time and the stopping state (best validation so far, patience
+counter), so a killed run continues exactly where its last checkpoint stood and takes the same decisions.
 """
 
 from __future__ import annotations
@@ -359,7 +361,8 @@ def train(
                     reason = "patience"
                 record["best_step"] = stop.best_step
             log.write(record)
-        if dist.main and reason is None and max_minutes and time.perf_counter() - t_start >= 60.0 * max_minutes:
+        if (dist.main and reason is None and max_minutes and step < cfg.train.steps
+                and time.perf_counter() - t_start >= 60.0 * max_minutes):  # the one decision wall-clock takes
             reason = "max_minutes"
         if dist.world > 1 and (stopping or max_minutes):  # rank 0 decides; every process stops alike
             import torch.distributed as tdist
