@@ -12,7 +12,13 @@ A checkpoint is a plain dict of tensors and primitive values::
     step              int, optimiser steps done
     optimizer         Adam state (training checkpoints only)
     sampler_states    per-process RNG states of the sample stream (training checkpoints only)
+    stop              stopping state: select, until, best_step, best_value, best_met, bad (training
+                      checkpoints of runs with --until or --patience)
     metrics           the last validation metrics
+    elapsed_s         wall-clock seconds of training behind it, over resumes (absent in older files)
+    best_step, stopped, last_step
+                      model.pt of a run stopped on validation: the step of these (best) weights, why the
+                      run ended ("until", "patience", "steps") and its last step
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from taxpose_cli.errors import TaxposeError, atomic_write
 
 KIND = "taxpose-model"
 # what a training checkpoint holds beyond the model itself; a shipped file drops it
-TRAINING_STATE = ("optimizer", "sampler_states")
+TRAINING_STATE = ("optimizer", "sampler_states", "stop")
 
 
 def models_dir() -> Path:
