@@ -159,24 +159,47 @@ def _kill_after(monkeypatch, n_checkpoints):
     return lambda: monkeypatch.setattr(training, "save_checkpoint", real)
 
 
-@pytest.mark.parametrize("stop_args", [["--patience", "3"], ["--until", "fit_rot_err_deg <= {bar}"]])
-def test_a_killed_run_resumes_to_the_same_decisions(tmp_path, tiny_dataset, monkeypatch, stop_args):
+def _patience_stop(rot, patience, start=0):
+    """The step a --patience run stops at, from the logged errors, counting from validation ``start`` on."""
+    best, bad = None, 0
+    for i in range(start, len(rot)):
+        if best is None or rot[i] < best:
+            best, bad = rot[i], 0
+        else:
+            bad += 1
+            if bad >= patience:
+                return i + 1
+    return None
+
+
+@pytest.mark.parametrize("kind", ["patience", "until"])
+def test_a_killed_run_resumes_to_the_same_decisions(tmp_path, tiny_dataset, monkeypatch, kind):
     ref = tmp_path / "ref"
-    assert invoke("train", tiny_dataset, "-o", ref, *EVERY, "--patience", "0").exit_code == 0
+    assert invoke("train", tiny_dataset, "-o", ref, *EVERY).exit_code == 0
     rot = [r["fit_rot_err_deg"] for r in vals(ref)]
-    # a bar first met after the first checkpoint (step 3): a new lowest error at a step ≥ 4
-    bar = next(r for j, r in enumerate(rot) if j >= 3 and r < min(rot[:j]))
-    stop_args = [a.format(bar=repr(bar)) for a in stop_args]
+    if kind == "patience":
+        # a kill step k (the first checkpoint) and a patience whose decision needs the counter and best value
+        # of the validations before k: a run that forgot them at the resume would stop elsewhere
+        k, p = next((k, p) for k in (2, 3, 4) for p in (1, 2, 3, 4)
+                    if (_patience_stop(rot, p) or 0) > k and _patience_stop(rot, p) != _patience_stop(rot, p, k))
+        stop_args = ["--patience", str(p)]
+    else:
+        # a bar first met after the first checkpoint: a new lowest error at a step > k
+        k = 3
+        stop_args = ["--until", f"fit_rot_err_deg <= {next(r for j, r in enumerate(rot) if j >= k and r < min(rot[:j]))!r}"]
+    every = sets(*TINY, "train.val_every=1", f"train.checkpoint_every={k}", "train.steps=12")
     whole = tmp_path / "whole"
-    assert invoke("train", tiny_dataset, "-o", whole, *EVERY, *stop_args).exit_code == 0
-    # killed after its first checkpoint (step 3): the validations of steps 4.. are lost, then redone
+    assert invoke("train", tiny_dataset, "-o", whole, *every, *stop_args).exit_code == 0
+    if kind == "patience":
+        assert json.loads((whole / "best.json").read_text())["last_step"] == _patience_stop(rot, p)
+    # killed after its first checkpoint (step k): the validations after it are lost, then redone
     cut = tmp_path / "cut"
     restore = _kill_after(monkeypatch, 1)
-    killed = invoke("train", tiny_dataset, "-o", cut, *EVERY, *stop_args)
+    killed = invoke("train", tiny_dataset, "-o", cut, *every, *stop_args)
     restore()
     assert str(killed.exception) == "killed"
-    assert torch.load(cut / "checkpoints" / "last.pt", weights_only=True)["step"] == 3
-    result = invoke("train", tiny_dataset, "-o", cut, "--resume", *EVERY, *stop_args)
+    assert torch.load(cut / "checkpoints" / "last.pt", weights_only=True)["step"] == k
+    result = invoke("train", tiny_dataset, "-o", cut, "--resume", *every, *stop_args)
     assert result.exit_code == 0, result.output
     strip = lambda rs: [{k: v for k, v in r.items() if k not in ("elapsed_s", "steps_per_s")} for r in rs]  # noqa
     assert strip(records(cut)) == strip(records(whole))
