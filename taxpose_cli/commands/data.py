@@ -6,6 +6,7 @@ that ``taxpose --help`` stays instant.
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 
 import typer
@@ -108,3 +109,100 @@ def merge(
     write_dataset(out, [demo for ds in datasets for demo in ds], task=first.task, phase=first.phase,
                   generator=generator, seed=first.seed, goal_names=first.goal_names)
     typer.echo(f"wrote {out}: {sum(len(ds) for ds in datasets)} demos from {len(files)} files", err=True)
+
+
+class ImportFormat(str, Enum):
+    manifest = "manifest"
+    ndf = "ndf"
+
+
+class NDFCloud(str, Enum):
+    teleport = "teleport"
+    pre_grasp = "pre_grasp"
+    post_grasp = "post_grasp"
+    init = "init"
+    post_teleport = "post_teleport"
+
+
+def _pair(option: str, text: str) -> tuple[int, int]:
+    from taxpose_cli.errors import TaxposeError
+
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise TaxposeError(option, f"{text!r} is not ACTION,ANCHOR class labels (e.g. 0,1)") from None
+    return a, b
+
+
+@app.command("import")
+def import_(
+    source: Path = typer.Argument(..., help="The manifest (.jsonl), or with --from ndf the folder of the "
+                                            "original's <i>_<cloud>_obj_points.npz files."),
+    out: Path = typer.Option(..., "--out", "-o", help="The HDF5 dataset to write."),
+    task: str = typer.Option(..., "--task", help="Task name recorded in the file, e.g. my.place or ndf.mug_place."),
+    source_format: ImportFormat = typer.Option(ImportFormat.manifest, "--from",
+                                               help="What SOURCE is: a JSON Lines manifest, or the original "
+                                                    "TAX-Pose NDF demos."),
+    phase: str = typer.Option(None, "--phase", help="Phase recorded in the file (free text; default empty). "
+                                                    "With --from ndf: grasp or place, default from the task "
+                                                    "name's ending (ndf.mug_place -> place)."),
+    seed: int = typer.Option(-1, "--seed", help="Dataset seed recorded in the file (-1 unknown)."),
+    goals: str = typer.Option(None, "--goals", help="Manifest: the goal names in order, e.g. in,on,left; "
+                                                    "default: the lines' goals in order of first use."),
+    ndf_cloud: NDFCloud = typer.Option(None, "--ndf-cloud", help="NDF: which clouds to read, "
+                                                                 "<i>_<cloud>_obj_points.npz (default: teleport "
+                                                                 "for place, pre_grasp for grasp)."),
+    ndf_classes: str = typer.Option(None, "--ndf-classes", help="NDF: action,anchor class labels (default: "
+                                                                "place 0,1 object on rack/slab; grasp 2,0 "
+                                                                "gripper to object)."),
+    ndf_min_points: int = typer.Option(1024, "--ndf-min-points", help="NDF: leave out demos with fewer action "
+                                                                      "or anchor points, as the original does."),
+    num_demos: int = typer.Option(None, "-n", "--num-demos", help="NDF: keep the first N demos by index "
+                                                                  "(default all)."),
+) -> None:
+    """Make an HDF5 dataset from your own demos (a JSON Lines manifest) or the original's NDF demos.
+
+    A manifest has one demo a line: {"action": "mug.ply", "anchor": "rack.ply"} and optionally "transform"
+    (4x4, the demo's T_AB when the clouds are not in task pose), "goal", "action_id", "anchor_id",
+    "action_labels" and "anchor_labels" (.npy of ints), "action_scale", "anchor_scale". Paths are relative
+    to the manifest; blank lines and # comments are skipped. A bad line is named by its number and
+    nothing is written.
+
+    Examples:
+      taxpose data import demos/manifest.jsonl -o data/my_place.h5 --task my.place
+      taxpose data import --from ndf ndf/mug_place/train_data/renders -o data/mug_place.h5 --task ndf.mug_place
+    """
+    import re
+
+    from taxpose_cli import importers
+    from taxpose_cli.dataset import write_dataset
+    from taxpose_cli.errors import TaxposeError
+
+    if source_format is ImportFormat.manifest:
+        for flag, value in (("--ndf-cloud", ndf_cloud), ("--ndf-classes", ndf_classes), ("-n", num_demos)):
+            if value is not None:
+                raise TaxposeError(flag, "only for --from ndf")
+        names = None
+        if goals is not None:
+            names = [g.strip() for g in goals.split(",")]
+            if not all(names):
+                raise TaxposeError("--goals", f"{goals!r}: empty goal name")
+        goal_names, n, demos = importers.read_manifest(source, names)
+        generator = {"importer": "manifest", "manifest": str(source)}
+        phase = phase or ""
+    else:
+        if goals is not None:
+            raise TaxposeError("--goals", "only for --from manifest (the NDF demos have no goals)")
+        if phase is None:
+            phase = next((p for p in importers.NDF_PHASES if re.search(rf"(^|[._]){p}$", task)), None)
+            if phase is None:
+                raise TaxposeError("--phase", f"give grasp or place (the task {task!r} does not end in either)")
+        classes = None if ndf_classes is None else _pair("--ndf-classes", ndf_classes)
+        generator, skipped, demos = importers.read_ndf(
+            source, phase=phase, cloud=None if ndf_cloud is None else ndf_cloud.value, classes=classes,
+            min_points=ndf_min_points, num_demos=num_demos)
+        for _, why in skipped:
+            typer.echo(f"left out {why}", err=True)
+        goal_names, n = [], len(generator["indices"])
+    write_dataset(out, demos, task=task, phase=phase, generator=generator, seed=seed, goal_names=goal_names)
+    typer.echo(f"wrote {out}: {n} demos from {source}", err=True)
