@@ -163,7 +163,8 @@ def import_(
     """Make an HDF5 dataset from your own demos (a JSON Lines manifest) or the original's NDF demos.
 
     A manifest has one demo a line: {"action": "mug.ply", "anchor": "rack.ply"} and optionally "transform"
-    (4x4, the demo's T_AB when the clouds are not in task pose), "goal", "action_id", "anchor_id",
+    (4x4 rigid, the T_AB that moves this action cloud to its task pose relative to the anchor; absent: the
+    clouds are in task pose already), "goal", "action_id", "anchor_id",
     "action_labels" and "anchor_labels" (.npy of ints), "action_scale", "anchor_scale". Paths are relative
     to the manifest; blank lines and # comments are skipped. A bad line is named by its number and
     nothing is written.
