@@ -28,8 +28,8 @@ from taxpose_cli.cloud_io import read_cloud_with_colors
 from taxpose_cli.dataset_schema import Demo, Invalid, check_demo, coerce_demo
 from taxpose_cli.errors import TaxposeError
 
-__all__ = ["MANIFEST_KEYS", "ManifestLine", "parse_manifest", "read_manifest", "NDF_PHASES", "NDF_CLOUDS",
-           "NDF_LABELS", "ndf_files", "read_ndf"]
+__all__ = ["MANIFEST_KEYS", "ManifestLine", "parse_manifest", "manifest_goals", "read_manifest",
+           "NDF_PHASES", "NDF_CLOUDS", "NDF_LABELS", "ndf_files", "read_ndf"]
 
 # --- manifest (JSON Lines) --------------------------------------------------------------------------
 
