@@ -1,8 +1,21 @@
-"""DGCNN point embedding (DCP variant) with a static k-NN graph and a fused EdgeConv.
+"""DGCNN point embeddings with a static k-NN graph, in two forms (``model.dgcnn``).
 
 Shapes: clouds are (B, N, 3), features (B, N, C). The graph is built once on xyz (k neighbours,
-self included) and reused by every EdgeConv layer. Edge feature: ``[x_j − x_i, x_i]`` (the DGCNN
-paper's choice; the authors' DCP code uses ``[x_j, x_i]``, an equivalent re-parametrisation).
+self included), never recomputed in feature space.
+
+- ``chained`` (the default, :class:`EdgeConv`): every EdgeConv layer re-gathers the edge feature
+  ``[x_j − x_i, x_i]`` (the DGCNN paper's) from the previous layer's pooled (B, N, C) features:
+  the four layers see 1-, 2-, 3- and 4-hop neighbourhoods, and layers 2–4 have 2·C_in inputs.
+- ``dcp`` (:class:`DCPEdgeLayer`, the authors' DCP DGCNN): one gather of ``[x_j, x_i]`` on xyz (the
+  reference code's edge feature), then four per-edge 1×1 convs applied in sequence to the (B, N, k, C)
+  edge features, each followed by a max over the neighbours; a 1-hop receptive field throughout.
+
+Kernels (``model.kernels``). ``auto`` runs the CPU specialisations below on CPU tensors (the k-d tree
+k-NN, sparse CSR sums and the packed-key ``torch.sparse.mm(..., reduce="amax")``, which PyTorch
+implements for CSR on the CPU only) and the portable ones elsewhere; ``portable`` always runs the
+portable ones: top-k k-NN on ``torch.cdist`` blocks, neighbour sums and maxima by gathering the
+(B, N, k, C) neighbour tensor (``index_select``) and reducing it, backward passes by autograd or
+``scatter_add``. Both compute the same quantities (tests/test_kernels.py).
 
 Fused EdgeConv. A direct implementation gathers a (B, N, k, 2C) edge tensor and runs a 1×1 conv
 on it: k times the FLOPs of a pointwise layer. Because the conv is linear,
@@ -13,7 +26,8 @@ the max over neighbours of ``relu(s (a_j + b_i) + c)`` is ``relu(s (max_j a_j + 
 s > 0, with min_j where s < 0. The result equals conv + BN + ReLU + max exactly, without the
 2C-wide edge tensor or its matmul.
 
-How the pieces are computed (all exact rearrangements, checked by tests/test_model_parity.py):
+How the pieces are computed on the CPU fast path (all exact rearrangements, checked by
+tests/test_model_parity.py):
 
 - edge statistics: one autograd function (:class:`_EdgeMoments`) with a hand-written backward;
   the neighbour sums ``Σ_{j∈N(i)} a_j`` and their transpose ``Σ_{i: j∈N(i)} b_i`` are sparse
@@ -56,7 +70,8 @@ class NeighbourGraph(NamedTuple):
 
     idx: torch.Tensor  # (B, N, k) neighbour indices, self included
     flat: torch.Tensor  # (B·N·k,) the same indices into the flattened (B·N) points
-    adj: torch.Tensor  # (B·N, B·N) sparse CSR adjacency, row i has ones at i's neighbours
+    adj: torch.Tensor | None  # (B·N, B·N) sparse CSR adjacency, row i has ones at i's neighbours;
+    #                           None: a graph for the portable kernels (no sparse tensors)
     indeg: torch.Tensor  # (B, N, 1) how many neighbourhoods each point belongs to
     adj_t: torch.Tensor | None = None  # adjᵀ as sparse CSR (for backward passes); None in inference
 
@@ -64,17 +79,33 @@ class NeighbourGraph(NamedTuple):
     def k(self) -> int:
         return self.idx.shape[-1]
 
+    @property
+    def fast(self) -> bool:
+        """Whether the CPU fast path's kernels run on this graph (it has a sparse adjacency)."""
+        return self.adj is not None
+
+
+KERNELS = ("auto", "portable")
+DGCNN_FORMS = ("chained", "dcp")
+
+
+def fast_kernels(kernels: str, device: torch.device | str) -> bool:
+    """Whether ``model.kernels`` selects the CPU fast path for tensors on ``device``."""
+    if kernels not in KERNELS:
+        raise ValueError(f"model.kernels = {kernels!r}; expected one of {', '.join(KERNELS)}")
+    return kernels == "auto" and torch.device(device).type == "cpu"
+
 
 _KNN_BLOCK = 16  # candidate blocks of the k-NN pre-selection
 
 
-def knn(points: torch.Tensor, k: int) -> torch.Tensor:
+def knn(points: torch.Tensor, k: int, kernels: str = "auto") -> torch.Tensor:
     """Indices (B, N, k) of each point's k nearest neighbours in xyz, itself included (unordered).
 
-    On CPUs a k-d tree (scipy's ``cKDTree``, on as many threads as torch uses), about twice as fast as
-    the top-k below; elsewhere :func:`knn_topk`.
+    The fast path (CPU tensors, ``kernels="auto"``): a k-d tree (scipy's ``cKDTree``, on as many
+    threads as torch uses), about twice as fast as the top-k below; otherwise :func:`knn_topk`.
     """
-    if points.device.type != "cpu" or k > points.shape[1]:
+    if not fast_kernels(kernels, points.device) or k > points.shape[1]:
         return knn_topk(points, k)
     from scipy.spatial import cKDTree
 
@@ -87,9 +118,10 @@ def knn(points: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def knn_topk(points: torch.Tensor, k: int) -> torch.Tensor:
-    """:func:`knn` by distances and top-k on any device.
+    """:func:`knn` by distances and top-k on any device (the portable k-NN).
 
-    One cloud at a time (an (N, N) block of distances, not (B, N, N)). Exact two-stage selection:
+    Distances are computed directly (``cdist`` without its matmul expansion ‖p‖² − 2pq + ‖q‖², whose
+    cancellation, and TF32 on GPUs, would perturb near-ties). One cloud at a time (an (N, N) block of distances, not (B, N, N)). Exact two-stage selection:
     each row of distances is cut into blocks of ``_KNN_BLOCK``; the k blocks with the smallest
     minima contain k nearest neighbours (a block holding one of them has its minimum among the k
     smallest block minima), so the final top-k runs over k·block candidates instead of all N
@@ -101,7 +133,7 @@ def knn_topk(points: torch.Tensor, k: int) -> torch.Tensor:
     with torch.autocast(device_type=points.device.type, enabled=False):
         p = points.to(torch.promote_types(points.dtype, torch.float32))
         for i in range(B):
-            d = torch.cdist(p[i], p[i])  # (N, N)
+            d = torch.cdist(p[i], p[i], compute_mode="donot_use_mm_for_euclid_dist")  # (N, N)
             if N % G or N // G < 2 * k:
                 out[i] = d.topk(k, dim=-1, largest=False, sorted=False).indices
                 continue
@@ -119,16 +151,22 @@ def _csr(rows: torch.Tensor, cols: torch.Tensor, n: int, device) -> torch.Tensor
         return torch.sparse_csr_tensor(rows, cols, torch.ones(cols.numel(), device=device), (n, n))
 
 
-def build_graph(points: torch.Tensor, k: int, transpose: bool | None = None) -> NeighbourGraph:
-    """The k-NN graph of ``points`` (B, N, 3); ``transpose`` (default: whether grad is enabled)
-    also builds adjᵀ, which the backward pass of the edge statistics needs."""
+def build_graph(points: torch.Tensor, k: int, transpose: bool | None = None, kernels: str = "auto",
+                sparse: bool = True) -> NeighbourGraph:
+    """The k-NN graph of ``points`` (B, N, 3). On the fast path (:func:`fast_kernels`) it carries the
+    sparse adjacency (unless ``sparse=False``) and, if ``transpose`` (default: whether grad is
+    enabled), adjᵀ, which the backward pass of the fast edge statistics needs; a portable graph has
+    neither."""
     B, N, _ = points.shape
     dev = points.device
-    idx = knn(points, k)  # (B, N, k)
+    fast = fast_kernels(kernels, dev)
+    idx = knn(points, k, kernels)  # (B, N, k)
     cols = (idx + (torch.arange(B, device=dev) * N).view(B, 1, 1)).reshape(-1)
+    counts = torch.bincount(cols, minlength=B * N)
+    if not (fast and sparse):
+        return NeighbourGraph(idx, cols, None, counts.to(torch.float32).view(B, N, 1), None)
     rows = torch.arange(B * N + 1, device=dev) * k  # CSR row pointers: k entries a row
     adj = _csr(rows, cols, B * N, dev)
-    counts = torch.bincount(cols, minlength=B * N)
     if transpose is None:
         transpose = torch.is_grad_enabled()
     adj_t = None
@@ -180,6 +218,17 @@ class _EdgeMoments(torch.autograd.Function):
         ga = w.view(-1, 1) * (g1 + 2 * g2 * af) + (2 * g2) * (ctx.adj_t.to(bf.dtype) @ bf)  # ∂/∂a_j
         gb = k * g1 + (2 * g2) * (s1 + k * bf)  # ∂/∂b_i
         return ga.to(ctx.dtypes[0]), gb.to(ctx.dtypes[1]), None, None, None, None
+
+
+def _edge_moments_portable(a: torch.Tensor, b: torch.Tensor, graph: NeighbourGraph):
+    """:class:`_EdgeMoments` on any device, the same sums by gathering (autograd backward)."""
+    acc = torch.promote_types(a.dtype, torch.float32)
+    af, bf = a.to(acc), b.to(acc)  # (B, N, C)
+    w = graph.indeg.to(acc)  # (B, N, 1)
+    s1 = gather_neighbours(af, graph).sum(dim=2)  # (B, N, C): Σ_{j∈N(i)} a_j
+    sum_z = (w * af).sum((0, 1)) + graph.k * bf.sum((0, 1))
+    sum_z2 = (w * af * af).sum((0, 1)) + 2 * (bf * s1).sum((0, 1)) + graph.k * (bf * bf).sum((0, 1))
+    return sum_z, sum_z2
 
 
 def _order_keys(v: torch.Tensor) -> torch.Tensor:
@@ -277,10 +326,9 @@ def _neighbour_max(v: torch.Tensor, graph: NeighbourGraph, need_index: bool):
     """Per point and channel, the largest v (B, N, C) over the point's neighbours, and (if asked)
     the neighbour's point index (B, N, C): one sparse CSR max-reduction (``reduce="amax"``) over
     the packed keys of :func:`_float_keys`, or the integer-key running max where denormals are
-    flushed to zero."""
-    if v.dtype not in (torch.bfloat16, torch.float16, torch.float32):  # e.g. fp64: a plain gathered max
-        best, j = gather_neighbours(v, graph).max(dim=2)
-        return best, (torch.gather(graph.idx, 2, j) if need_index else None)
+    flushed to zero. On a portable graph (or for fp64) a gathered max (:func:`_neighbour_max_portable`)."""
+    if not graph.fast or v.dtype not in (torch.bfloat16, torch.float16, torch.float32):
+        return _neighbour_max_portable(v, graph, need_index)
     if _denormals_kept():
         keys = _float_keys(v)
         adj = graph.adj if keys.dtype == graph.adj.dtype else graph.adj.to(keys.dtype)
@@ -289,6 +337,14 @@ def _neighbour_max(v: torch.Tensor, graph: NeighbourGraph, need_index: bool):
         best = _neighbour_max_keys(_order_keys(v), graph)
         value, index = _key_values(best), (_key_index(best) if need_index else None)
     return value.view(v.shape).to(v.dtype), (index.view(v.shape) if need_index else None)
+
+
+def _neighbour_max_portable(v: torch.Tensor, graph: NeighbourGraph, need_index: bool):
+    """:func:`_neighbour_max` on any device: gather the (B, N, k, C) neighbour values, then max over k."""
+    if not need_index:
+        return gather_neighbours(v, graph).amax(dim=2), None
+    best, j = gather_neighbours(v, graph).max(dim=2)  # j: the neighbour's rank (B, N, C)
+    return best, torch.gather(graph.idx, 2, j)  # its point index
 
 
 @torch.no_grad()
@@ -331,8 +387,11 @@ class EdgeConv(nn.Module):
         B, N, C = a.shape
         count = B * N * graph.k
         with torch.autocast(device_type=a.device.type, enabled=False):
-            s1, s2 = _EdgeMoments.apply(a.reshape(B * N, C), b.reshape(B * N, C), graph.adj,
-                                        graph.adj_t, graph.indeg, graph.k)
+            if graph.fast:
+                s1, s2 = _EdgeMoments.apply(a.reshape(B * N, C), b.reshape(B * N, C), graph.adj,
+                                            graph.adj_t, graph.indeg, graph.k)
+            else:
+                s1, s2 = _edge_moments_portable(a, b, graph)
             mean = s1 / count
             return mean, (s2 / count - mean * mean).clamp_min(0.0), count
 
@@ -409,35 +468,79 @@ def pointwise_mlp(widths: list[int]) -> PointwiseMLP:
     return PointwiseMLP(*layers)
 
 
+class DCPEdgeLayer(nn.Module):
+    """One layer of the DCP-form DGCNN: a 1×1 conv (Linear, no bias) + BatchNorm over the B·N·k edges
+    + ReLU on per-edge features (B, N, k, C_in) -> (B, N, k, C_out)."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.lin = nn.Linear(c_in, c_out, bias=False)
+        self.bn = nn.BatchNorm1d(c_out)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        z = self.lin(h)
+        return F.relu_(self.bn(z.reshape(-1, z.shape[-1])).view(z.shape))
+
+
 class DGCNN(nn.Module):
     """Per-point embedding (B, N, 3) -> (B, N, emb_dims) of a mean-centred cloud.
 
-    EdgeConv widths 64, 64, 128, 256 (concatenated to 512), then a pointwise conv + BN + ReLU to
-    ``emb_dims``. Goal conditioning (App. E.3): a one-hot goal code (B, num_goals) is projected by a
-    Linear layer and concatenated to every point's features before that last conv.
+    Widths 64, 64, 128, 256 (concatenated to 512), then a pointwise conv + BN + ReLU to
+    ``emb_dims``. ``form``: ``"chained"`` (:class:`EdgeConv` layers, each re-gathering from the previous
+    layer's pooled features) or ``"dcp"`` (:class:`DCPEdgeLayer` layers on the edge features of one
+    gather); see the module docstring. Goal conditioning (App. E.3): a one-hot goal code
+    (B, num_goals) is projected by a Linear layer and concatenated to every point's features before
+    that last conv.
     """
 
     widths = (64, 64, 128, 256)
 
-    def __init__(self, emb_dims: int = 512, k: int = 20, num_goals: int = 0, goal_dims: int = 64):
+    def __init__(self, emb_dims: int = 512, k: int = 20, num_goals: int = 0, goal_dims: int = 64,
+                 form: str = "chained", kernels: str = "auto"):
         super().__init__()
-        self.k = k
-        c_ins = (3,) + self.widths[:-1]
-        self.edge_convs = nn.ModuleList(EdgeConv(ci, co) for ci, co in zip(c_ins, self.widths))
+        if form not in DGCNN_FORMS:
+            raise ValueError(f"model.dgcnn = {form!r}; expected one of {', '.join(DGCNN_FORMS)}")
+        fast_kernels(kernels, "cpu")  # validates the name
+        self.k, self.form, self.kernels = k, form, kernels
+        if form == "chained":
+            c_ins = (3,) + self.widths[:-1]
+            self.edge_convs = nn.ModuleList(EdgeConv(ci, co) for ci, co in zip(c_ins, self.widths))
+        else:  # the first layer sees [x_j, x_i] (6 channels), the others the previous layer's edge features
+            c_ins = (6,) + self.widths[:-1]
+            self.edge_convs = nn.ModuleList(DCPEdgeLayer(ci, co) for ci, co in zip(c_ins, self.widths))
         self.num_goals = num_goals
         self.goal_proj = nn.Linear(num_goals, goal_dims) if num_goals > 0 else None
         c_cat = sum(self.widths) + (goal_dims if num_goals > 0 else 0)
         self.project = pointwise_mlp([c_cat, emb_dims])
 
-    def forward(self, points: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
-        B, N, _ = points.shape  # (B, N, 3), already mean-centred by the caller
-        if N < self.k:
-            raise ValueError(f"a cloud of {N} points has fewer than k = {self.k} points")
-        graph = build_graph(points, self.k)  # static graph on xyz, shared by all layers
+    def _chained(self, points: torch.Tensor) -> list[torch.Tensor]:
+        graph = build_graph(points, self.k, kernels=self.kernels)  # static graph on xyz, shared by all layers
         feats, x = [], points
         for conv in self.edge_convs:
             x = conv(x, graph)  # (B, N, width)
             feats.append(x)
+        return feats
+
+    def _dcp(self, points: torch.Tensor) -> list[torch.Tensor]:
+        graph = build_graph(points, self.k, kernels=self.kernels, sparse=False)  # only the indices are used
+        out_dtype = compute_dtype(points)
+        # the first layer (xyz input) in fp32 whatever the autocast, as in EdgeConv
+        with torch.autocast(device_type=points.device.type, enabled=False):
+            x = points.to(torch.promote_types(points.dtype, torch.float32))
+            xj = gather_neighbours(x, graph)  # (B, N, k, 3)
+            h = self.edge_convs[0](torch.cat([xj, x.unsqueeze(2).expand_as(xj)], dim=-1)).to(out_dtype)
+        feats = [h.amax(dim=2)]  # max over the k neighbours: (B, N, 64)
+        for layer in self.edge_convs[1:]:
+            h = layer(h)  # (B, N, k, width), per edge
+            feats.append(h.amax(dim=2).to(out_dtype))
+        return feats
+
+    def forward(self, points: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        B, N, _ = points.shape  # (B, N, 3), already mean-centred by the caller
+        if N < self.k:
+            raise ValueError(f"a cloud of {N} points has fewer than k = {self.k} points")
+        feats = self._chained(points) if self.form == "chained" else self._dcp(points)
+        x = feats[-1]
         if self.goal_proj is not None:
             if goal is None:
                 raise ValueError("this model is goal-conditioned: a goal code is required")

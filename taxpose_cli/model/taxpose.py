@@ -24,7 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from taxpose_cli.model.dgcnn import DGCNN
+from taxpose_cli.model.dgcnn import DGCNN, DGCNN_FORMS, KERNELS
 from taxpose_cli.model.heads import ResidualHead, WeightHead, normalise_weights
 from taxpose_cli.model.transformer import CrossObjectTransformer, MLPCross
 from taxpose_cli.svd import weighted_svd
@@ -54,11 +54,14 @@ class ModelConfig:
     translation_only: bool = False  # fix R = I in the SVD (Eq. 14a's special case)
     num_goals: int = 0  # > 0: goal-conditioned (TAX-Pose GC, App. E.3) with this many goals
     goal_dims: int = 64  # width of the projected goal code
+    dgcnn: str = "chained"  # DGCNN form: "chained" (EdgeConvs re-gathering pooled features) or "dcp" (the authors')
+    kernels: str = "auto"  # "auto": CPU fast path on CPU tensors, portable elsewhere; "portable": always portable
 
     def __post_init__(self):
         for name, value, allowed in (("method", self.method, METHODS), ("cross", self.cross, CROSS_MODES),
                                      ("correspondence", self.correspondence, CORRESPONDENCE_MODES),
-                                     ("weights", self.weights, WEIGHT_MODES)):
+                                     ("weights", self.weights, WEIGHT_MODES), ("dgcnn", self.dgcnn, DGCNN_FORMS),
+                                     ("kernels", self.kernels, KERNELS)):
             if value not in allowed:
                 raise ValueError(f"model.{name} = {value!r}; expected one of {', '.join(allowed)}")
         for name in ("emb_dims", "k", "heads", "ff_dims", "goal_dims"):
@@ -169,7 +172,7 @@ class ObjectBranch(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.embed = DGCNN(cfg.emb_dims, cfg.k, cfg.num_goals, cfg.goal_dims)
+        self.embed = DGCNN(cfg.emb_dims, cfg.k, cfg.num_goals, cfg.goal_dims, form=cfg.dgcnn, kernels=cfg.kernels)
         if cfg.cross == "transformer":
             self.cross = CrossObjectTransformer(cfg.emb_dims, cfg.heads, cfg.ff_dims)
         else:
