@@ -48,10 +48,19 @@ class PretrainConfig:
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 10
+    dgcnn: str = "chained"  # must match model.dgcnn ("chained" or "dcp")
+    kernels: str = "auto"  # as model.kernels: "auto" or "portable" (how, not what: may change on resume)
 
     def __post_init__(self):
+        from taxpose_cli.model.dgcnn import DGCNN_FORMS, KERNELS
+
+        for name, allowed in (("dgcnn", DGCNN_FORMS), ("kernels", KERNELS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"train.{name} = {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if isinstance(value, str):
+                continue
             if f.name != "seed" and not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"train.{f.name} = {value}; expected > 0")
         if self.num_points < self.k:
@@ -87,10 +96,11 @@ def invariance_score(embed: DGCNN, clouds: torch.Tensor, gen: torch.Generator) -
     """
     was = embed.training
     embed.eval()
-    moved = se3.transform_points(random_rigid(clouds.shape[0], gen), clouds)
+    # the transforms are drawn on the CPU (the generator's device, reproducible anywhere), used on the clouds'
+    moved = se3.transform_points(random_rigid(clouds.shape[0], gen).to(clouds.device), clouds)
     phi = torch.nn.functional.normalize(embed(clouds - clouds.mean(1, keepdim=True)), dim=-1)
     psi = torch.nn.functional.normalize(embed(moved - moved.mean(1, keepdim=True)), dim=-1)
-    hit = (phi @ psi.transpose(1, 2)).argmax(-1) == torch.arange(clouds.shape[1])
+    hit = (phi @ psi.transpose(1, 2)).argmax(-1) == torch.arange(clouds.shape[1], device=clouds.device)
     embed.train(was)
     return float(hit.float().mean())
 
@@ -128,7 +138,7 @@ def pretrain(bank: CloudBank, cfg: PretrainConfig, out: Path, *, category: str, 
     run = out.with_name(out.name + ".run")
     last = run / "last.pt"
     torch.manual_seed(cfg.seed)
-    embed = DGCNN(cfg.emb_dims, cfg.k).to(dev)
+    embed = DGCNN(cfg.emb_dims, cfg.k, form=cfg.dgcnn, kernels=cfg.kernels).to(dev)
     optim = torch.optim.Adam(embed.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     start = 0
@@ -136,8 +146,11 @@ def pretrain(bank: CloudBank, cfg: PretrainConfig, out: Path, *, category: str, 
         if not last.exists():
             raise TaxposeError(run, "nothing to resume: no last.pt")
         state = load_checkpoint(last, kind=EMBEDDING_KIND)
-        saved = {k: v for k, v in state["pretrain"].items() if k != "steps"}
-        if saved != {k: v for k, v in dataclasses.asdict(cfg).items() if k != "steps"}:
+        # settings that may differ on resume: the step count and the kernels; a run saved before a setting
+        # existed ran with its default
+        free = ("steps", "kernels")
+        saved = {k: v for k, v in {**dataclasses.asdict(PretrainConfig()), **state["pretrain"]}.items() if k not in free}
+        if saved != {k: v for k, v in dataclasses.asdict(cfg).items() if k not in free}:
             raise TaxposeError(last, "cannot resume with different settings than the checkpoint")
         embed.load_state_dict(state["model"])
         optim.load_state_dict(state["optimizer"])
@@ -190,8 +203,9 @@ def load_embedding(path: str | Path, model_cfg) -> dict:
 
     data = load_checkpoint(path, kind=EMBEDDING_KIND)
     p = data["pretrain"]
-    if (p["emb_dims"], p["k"]) != (model_cfg.emb_dims, model_cfg.k) or model_cfg.num_goals:
-        raise TaxposeError(path, f"embedding has emb_dims {p['emb_dims']}, k {p['k']}; the model has emb_dims "
-                                 f"{model_cfg.emb_dims}, k {model_cfg.k}"
+    form = p.get("dgcnn", "chained")  # embeddings saved before model.dgcnn existed are chained
+    if (p["emb_dims"], p["k"], form) != (model_cfg.emb_dims, model_cfg.k, model_cfg.dgcnn) or model_cfg.num_goals:
+        raise TaxposeError(path, f"embedding has emb_dims {p['emb_dims']}, k {p['k']}, dgcnn {form}; the model has "
+                                 f"emb_dims {model_cfg.emb_dims}, k {model_cfg.k}, dgcnn {model_cfg.dgcnn}"
                                  + (", goal-conditioned" if model_cfg.num_goals else ""))
     return data["model"]

@@ -11,14 +11,34 @@ The B half is rewritten as correspondences ṽ^B -> p^B of the same T. Each half
 own weighted centroid, the halves are stacked into one cross-covariance (Eq. 13a), the rotation is
 the determinant-corrected ``U diag(1, 1, det) Vᵀ`` (Eq. 13b) and the translation is the
 point-count-weighted average of the halves' translations (Eq. 14a). Everything runs in float32 or
-better whatever the surrounding autocast, since an SVD in bf16 is too coarse.
+better whatever the surrounding autocast, since an SVD in bf16 is too coarse, and with TF32 off
+(:func:`full_fp32_matmul`): TF32 keeps 10 mantissa bits, as coarse as fp16 for the covariance.
 """
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from taxpose_cli.se3 import make_transform
+
+
+@contextlib.contextmanager
+def full_fp32_matmul():
+    """Float32 matmuls in full float32, not TF32, inside the block (the previous setting after it).
+
+    TF32 is off by default, but a user or a library may turn it on for the network's speed
+    (``torch.backends.cuda.matmul.allow_tf32`` or ``torch.set_float32_matmul_precision``, which set the
+    same state); the geometric part (soft correspondences, covariance, rotation) must not lose precision
+    to it. Saved and restored as the matmul precision, which covers both spellings. cuDNN's own settings
+    (convolutions, none here) are left alone. Harmless on CPUs, where "highest" is the default."""
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(previous)
 
 
 def _weighted_centroid(X: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -68,7 +88,7 @@ def weighted_svd(
     Differentiable (torch.linalg.svd); computed in at least float32.
     """
     dtype = torch.promote_types(P_A.dtype, torch.float32)
-    with torch.autocast(device_type=P_A.device.type, enabled=False):
+    with torch.autocast(device_type=P_A.device.type, enabled=False), full_fp32_matmul():
         P_A, V_A = P_A.to(dtype), V_A.to(dtype)
         w_A = _uniform(P_A) if w_A is None else w_A.to(dtype)
         H, src_a, tgt_a = _half(P_A, V_A, w_A)

@@ -64,24 +64,32 @@ def resolve_precision(name: str, device: torch.device) -> str:
 class Dist:
     rank: int = 0
     world: int = 1
+    local_rank: int = 0
 
     @property
     def main(self) -> bool:
         return self.rank == 0
 
 
+def process_group_backend(device: torch.device) -> str:
+    """The torch.distributed backend for training on ``device``: NCCL on CUDA, gloo otherwise."""
+    return "nccl" if device.type == "cuda" else "gloo"
+
+
 def init_distributed(device: torch.device) -> Dist:
-    """Join the torchrun process group if launched under torchrun (gloo on CPU, NCCL on GPU)."""
+    """Join the torchrun process group if launched under torchrun (:func:`process_group_backend`); on CUDA
+    each process uses the GPU of its LOCAL_RANK (``device`` of the caller is then ``cuda:LOCAL_RANK``)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return Dist()
     import torch.distributed as dist
 
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     if device.type == "cuda":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    return Dist(dist.get_rank(), dist.get_world_size())
+        torch.cuda.set_device(local_rank)  # before NCCL's first collective, which binds to the current device
+    if not dist.is_initialized():
+        dist.init_process_group(process_group_backend(device))
+    return Dist(dist.get_rank(), dist.get_world_size(), local_rank)
 
 
 @torch.no_grad()
@@ -168,6 +176,8 @@ def train(
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
     dist = init_distributed(dev)
+    if dev.type == "cuda" and dist.world > 1:
+        dev = torch.device("cuda", dist.local_rank)  # DDP's device_ids need the index
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "checkpoints"
     last = ckpt_dir / "last.pt"
@@ -178,6 +188,8 @@ def train(
             raise TaxposeError(out_dir, "nothing to resume: no checkpoints/last.pt")
         state = load_checkpoint(last, task or None)
         saved = from_dict(state["config"], str(last))
+        # model.kernels says how the same model is computed, not what it is: it may change on resume
+        saved.model.kernels = cfg.model.kernels
         for section in ("model", "loss", "sample"):
             if getattr(saved, section) != getattr(cfg, section):
                 raise TaxposeError(last, f"cannot resume with different {section} settings than the checkpoint")

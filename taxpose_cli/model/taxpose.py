@@ -27,7 +27,7 @@ from torch import nn
 from taxpose_cli.model.dgcnn import DGCNN, DGCNN_FORMS, KERNELS
 from taxpose_cli.model.heads import ResidualHead, WeightHead, normalise_weights
 from taxpose_cli.model.transformer import CrossObjectTransformer, MLPCross
-from taxpose_cli.svd import weighted_svd
+from taxpose_cli.svd import full_fp32_matmul, weighted_svd
 
 CROSS_MODES = ("transformer", "mlp")
 CORRESPONDENCE_MODES = ("attention", "dot")
@@ -246,7 +246,7 @@ class TAXPose(nn.Module):
 
         (delta_a, logit_a), (delta_b, logit_b) = self._pair(lambda: heads(self.action, psi_a),
                                                             lambda: heads(self.anchor, psi_b), P_a.device)
-        with torch.autocast(device_type=P_a.device.type, enabled=False):
+        with torch.autocast(device_type=P_a.device.type, enabled=False), full_fp32_matmul():
             if fast:  # (B, N, 3), (B, M, 3): Eq. 5 with Eq. 11's weights, carried through the attention
                 V_a, V_b = carried
             else:
