@@ -7,6 +7,27 @@ import pytest
 
 from taxpose_cli.dataset import Demo, write_dataset
 
+
+def pytest_addoption(parser):
+    parser.addoption("--kernels", choices=("auto", "portable"), default="auto",
+                     help="portable: run every DGCNN in this process on the portable kernels, as on a GPU "
+                          "(model.kernels = auto then means portable on the CPU too)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "fast_path: tests the CPU fast path itself (skipped under --kernels=portable)")
+
+
+@pytest.fixture(autouse=True)
+def _forced_kernels(request, monkeypatch):
+    if request.config.getoption("--kernels") == "portable":
+        if request.node.get_closest_marker("fast_path"):
+            pytest.skip("tests the CPU fast path, which --kernels=portable turns off")
+        import taxpose_cli.model.dgcnn as dgcnn
+
+        fast_kernels = dgcnn.fast_kernels
+        monkeypatch.setattr(dgcnn, "fast_kernels", lambda kernels, device: fast_kernels(kernels, device) and False)
+
 # A model small enough to train a few steps in seconds on 2 CPU cores.
 TINY = ["model.emb_dims=32", "model.ff_dims=64", "model.k=8", "sample.num_points=96", "train.batch_size=2",
         "train.val_samples=4", "train.log_every=1"]

@@ -61,6 +61,7 @@ def _pair(form: str, train: bool, seed: int = 1):
     return fast, portable
 
 
+@pytest.mark.fast_path
 def test_kernels_setting_is_validated_and_auto_means_fast_on_cpu_only():
     assert fast_kernels("auto", "cpu") and not fast_kernels("portable", "cpu")
     assert not fast_kernels("auto", "cuda") and not fast_kernels("auto", "meta")
@@ -210,6 +211,7 @@ def cpu_only_ops_raise(monkeypatch):
     return in_net
 
 
+@pytest.mark.fast_path
 def test_the_guards_catch_the_fast_path(cpu_only_ops_raise, monkeypatch):
     """The fixture's guards do fire on the CPU fast path and on a numpy round-trip inside the network
     (so the next test can fail), and let the portable model through."""

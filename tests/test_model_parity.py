@@ -437,3 +437,89 @@ def test_float64_model_runs_and_gradchecks_edgeconv():
     m = MultiHeadAttention(8, 2).double()
     y, w = m(torch.randn(1, 6, 8, dtype=torch.float64), torch.randn(1, 7, 8, dtype=torch.float64), need_weights=True)
     assert y.dtype == w.dtype == torch.float64
+
+
+# ---------------------------------------------------------------------------------------------
+# The DCP-form DGCNN (model.dgcnn = "dcp")
+
+
+class ReferenceDCPDGCNN(torch.nn.Module):
+    """The authors' (DCP's) DGCNN written out in its own layout: (B, C, N) clouds, a dense k-NN by full
+    pairwise distances, edge features [x_j, x_i] as a (B, 6, N, k) tensor, Conv2d 1×1 + BatchNorm2d +
+    ReLU applied in sequence on the edge features, a max over k after each, the four maxima concatenated
+    (512) and Conv1d + BatchNorm1d + ReLU to emb_dims."""
+
+    def __init__(self, emb_dims, k):
+        super().__init__()
+        self.k = k
+        widths = (64, 64, 128, 256)
+        self.convs = torch.nn.ModuleList(torch.nn.Conv2d(ci, co, 1, bias=False)
+                                         for ci, co in zip((6, 64, 64, 128), widths))
+        self.bns = torch.nn.ModuleList(torch.nn.BatchNorm2d(co) for co in widths)
+        self.conv5 = torch.nn.Conv1d(sum(widths), emb_dims, 1, bias=False)
+        self.bn5 = torch.nn.BatchNorm1d(emb_dims)
+
+    def forward(self, x):  # x: (B, 3, N)
+        b, _, n = x.shape
+        pts = x.transpose(1, 2)  # (B, N, 3)
+        d = ((pts.unsqueeze(2) - pts.unsqueeze(1)) ** 2).sum(-1)  # (B, N, N) squared distances
+        idx = d.topk(self.k, dim=-1, largest=False).indices  # (B, N, k), self included
+        xj = torch.gather(pts.unsqueeze(1).expand(b, n, n, 3), 2, idx.unsqueeze(-1).expand(b, n, self.k, 3))
+        xi = pts.unsqueeze(2).expand(b, n, self.k, 3)
+        h = torch.cat([xj, xi], dim=-1).permute(0, 3, 1, 2)  # (B, 6, N, k)
+        maxima = []
+        for conv, bn in zip(self.convs, self.bns):
+            h = F.relu(bn(conv(h)))
+            maxima.append(h.max(dim=-1).values)  # (B, C, N)
+        return F.relu(self.bn5(self.conv5(torch.cat(maxima, dim=1))))  # (B, emb_dims, N)
+
+    def copy_into(self, net: DGCNN):
+        """Copy this reference's weights (and BN state) into ``net`` (a DGCNN of form "dcp")."""
+        with torch.no_grad():
+            for conv, bn, layer in zip(self.convs, self.bns, net.edge_convs):
+                layer.lin.weight.copy_(conv.weight[:, :, 0, 0])
+                layer.bn.load_state_dict(bn.state_dict())
+            net.project[0].weight.copy_(self.conv5.weight[:, :, 0])
+            net.project[1].load_state_dict(self.bn5.state_dict())
+
+
+@pytest.mark.parametrize("kernels", ["auto", "portable"])
+@pytest.mark.parametrize("train", [True, False])
+def test_dcp_dgcnn_matches_a_direct_transcription(train, kernels):
+    """model.dgcnn = "dcp" against ReferenceDCPDGCNN with the same weights: outputs, gradients wrt the points
+    and the weights, and the BN running statistics, on both kernel paths."""
+    ref = ReferenceDCPDGCNN(32, K)
+    with torch.no_grad():  # non-trivial BN states, of both signs
+        for bn in list(ref.bns) + [ref.bn5]:
+            bn.weight.copy_(torch.randn(bn.weight.shape))
+            bn.bias.copy_(torch.randn(bn.bias.shape) * 0.3)
+            bn.running_mean.copy_(torch.randn(bn.running_mean.shape) * 0.1)
+            bn.running_var.copy_(torch.rand(bn.running_var.shape) + 0.5)
+    net = DGCNN(emb_dims=32, k=K, form="dcp", kernels=kernels)
+    ref.copy_into(net)
+    net.train(train), ref.train(train)
+    P = _cloud().requires_grad_()
+    out = net(P)
+    exp = ref(P.transpose(1, 2)).transpose(1, 2)
+    _close(out, exp, what="dcp output")
+    g = torch.randn_like(out)
+    got = torch.autograd.grad(out, [P, net.edge_convs[0].lin.weight, net.edge_convs[3].lin.weight,
+                                    net.edge_convs[2].bn.weight, net.project[0].weight], g)
+    want = torch.autograd.grad(exp, [P, ref.convs[0].weight, ref.convs[3].weight, ref.bns[2].weight,
+                                     ref.conv5.weight], g)
+    for name, a, b in zip(["points", "conv1", "conv4", "bn3", "conv5"], got, want):
+        _close(a, b.reshape(a.shape), rtol=1e-3, atol=1e-4, what=f"dcp grad {name}")
+    for layer, bn in zip(net.edge_convs, ref.bns):
+        _close(layer.bn.running_mean, bn.running_mean, what="running_mean")
+        _close(layer.bn.running_var, bn.running_var, what="running_var")
+    # the structure: one gather on xyz, 6 input channels, widths 64, 64, 128, 256 -> 512 -> emb_dims
+    assert [layer.lin.weight.shape[1] for layer in net.edge_convs] == [6, 64, 64, 128]
+    assert net.project[0].weight.shape == (32, 512)
+
+
+def test_dcp_dgcnn_differs_from_chained():
+    """The two forms are different networks: other parameters (layers 2-4 half as wide at the input)."""
+    chained, dcp = DGCNN(32, K), DGCNN(32, K, form="dcp")
+    n = lambda m: sum(p.numel() for p in m.parameters())
+    assert n(chained) - n(dcp) == 64 * 64 + 64 * 128 + 128 * 256  # the x_i halves of layers 2-4
+    assert set(chained.state_dict()) != set(dcp.state_dict())
