@@ -338,3 +338,22 @@ def test_device_cuda_without_cuda_is_one_line_and_exit_2(tmp_path, tiny_dataset,
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: --device: cuda"), result.output
     assert not (tmp_path / "r" / "model.pt").exists() and not (tmp_path / "p.json").exists()
+
+
+def test_resume_may_change_the_kernels_but_not_the_dgcnn_form(tmp_path, tiny_dataset):
+    from conftest import TINY
+    from taxpose_cli.cli import app
+
+    def train(*extra):
+        argv = ["train", str(tiny_dataset), "-o", str(tmp_path / "r")]
+        for item in (*TINY, *extra):
+            argv += ["--set", item]
+        return CliRunner().invoke(app, argv + (["--resume"] if "train.steps=2" in extra else []))
+
+    assert train("train.steps=1").exit_code == 0
+    other_form = train("train.steps=2", "model.dgcnn=dcp")
+    assert other_form.exit_code == 2 and "model settings" in other_form.output
+    resumed = train("train.steps=2", "model.kernels=portable")
+    assert resumed.exit_code == 0, resumed.output
+    saved = torch.load(tmp_path / "r" / "model.pt", weights_only=True)
+    assert saved["step"] == 2 and saved["config"]["model"]["kernels"] == "portable"

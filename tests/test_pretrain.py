@@ -123,3 +123,30 @@ def test_an_embedding_of_another_architecture_is_refused(tmp_path, tiny_dataset,
     model_ckpt = runner.invoke(app, ["train", str(tiny_dataset), "-o", str(tmp_path / "r2"),
                                      "--pretrained-action", str(tmp_path / "nope.pt"), *sets(*TINY, "train.steps=1")])
     assert model_ckpt.exit_code == 2 and "no such checkpoint" in model_ckpt.output
+
+
+def test_a_dcp_embedding_loads_into_a_dcp_model_only(tmp_path, post_category):
+    """train.dgcnn=dcp pretrains the DCP form; its embedding fits model.dgcnn=dcp and is refused by the
+    chained form; an embedding saved before the setting existed counts as chained."""
+    from taxpose_cli.checkpoint import load_checkpoint, save_checkpoint
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.model.taxpose import ModelConfig, TAXPose
+    from taxpose_cli.pretraining import EMBEDDING_KIND, load_embedding
+
+    cfg = PretrainConfig(**TINY_PRE, steps=1, checkpoint_every=1, dgcnn="dcp", kernels="portable")
+    pretrain(CloudBank(post_category.instances("train"), sample_post, cfg), cfg, tmp_path / "dcp.pt",
+             category="post", precision="fp32")
+    small = dict(emb_dims=32, k=8, ff_dims=64)
+    model = TAXPose(ModelConfig(**small, dgcnn="dcp"))
+    model.action.embed.load_state_dict(load_embedding(tmp_path / "dcp.pt", model.cfg))
+    assert "edge_convs.0.lin.weight" in load_embedding(tmp_path / "dcp.pt", model.cfg)
+    with pytest.raises(TaxposeError, match="dgcnn dcp"):
+        load_embedding(tmp_path / "dcp.pt", ModelConfig(**small))
+    old = load_checkpoint(tmp_path / "dcp.pt", kind=EMBEDDING_KIND)
+    for key in ("dgcnn", "kernels"):
+        del old["pretrain"][key]
+    old["model"] = TAXPose(ModelConfig(**small)).action.embed.state_dict()
+    save_checkpoint(tmp_path / "old.pt", old, kind=EMBEDDING_KIND)
+    assert set(load_embedding(tmp_path / "old.pt", ModelConfig(**small))) == set(old["model"])
+    with pytest.raises(ValueError, match="train.dgcnn"):
+        PretrainConfig(dgcnn="other")

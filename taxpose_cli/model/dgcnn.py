@@ -479,7 +479,15 @@ class DCPEdgeLayer(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         z = self.lin(h)
-        return F.relu_(self.bn(z.reshape(-1, z.shape[-1])).view(z.shape))
+        # out of place: an in-place ReLU on the view would add a CopySlices pass over the edges to the backward
+        return F.relu(self.bn(z.reshape(-1, z.shape[-1]))).view(z.shape)
+
+
+def _max_over_neighbours(h: torch.Tensor) -> torch.Tensor:
+    """(B, N, k, C) -> (B, N, C). ``max`` rather than ``amax``: its backward scatters the gradient to one
+    winner (ties: one of them, as the fast path does), where amax's compares, counts and divides over the
+    whole edge tensor (measured: 0.56 s against 0.88 s for a (8, 1024, 20, 256) bf16 tensor on one core)."""
+    return h.max(dim=2).values
 
 
 class DGCNN(nn.Module):
@@ -529,10 +537,10 @@ class DGCNN(nn.Module):
             x = points.to(torch.promote_types(points.dtype, torch.float32))
             xj = gather_neighbours(x, graph)  # (B, N, k, 3)
             h = self.edge_convs[0](torch.cat([xj, x.unsqueeze(2).expand_as(xj)], dim=-1)).to(out_dtype)
-        feats = [h.amax(dim=2)]  # max over the k neighbours: (B, N, 64)
+        feats = [_max_over_neighbours(h)]  # max over the k neighbours: (B, N, 64)
         for layer in self.edge_convs[1:]:
             h = layer(h)  # (B, N, k, width), per edge
-            feats.append(h.amax(dim=2).to(out_dtype))
+            feats.append(_max_over_neighbours(h).to(out_dtype))
         return feats
 
     def forward(self, points: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
