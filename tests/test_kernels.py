@@ -357,3 +357,24 @@ def test_resume_may_change_the_kernels_but_not_the_dgcnn_form(tmp_path, tiny_dat
     assert resumed.exit_code == 0, resumed.output
     saved = torch.load(tmp_path / "r" / "model.pt", weights_only=True)
     assert saved["step"] == 2 and saved["config"]["model"]["kernels"] == "portable"
+
+
+def test_shipped_place_model_predicts_the_same_on_the_portable_kernels(monkeypatch):
+    """The shipped checkpoint (model.kernels absent: auto) predicts, in fp32, the same pose whichever kernels
+    run its DGCNNs (what a GPU user gets from the same file)."""
+    from taxpose_cli.checkpoint import shipped_model
+    from taxpose_cli.commands.predict import Predictor
+
+    monkeypatch.delenv("TAXPOSE_MODELS", raising=False)
+    pred = Predictor(shipped_model("ndf.mug_place"), "cpu", "fp32", 0, "ndf.mug_place")
+    assert pred.cfg.model.kernels == "auto" and pred.cfg.model.dgcnn == "chained"
+    rng = np.random.default_rng(1)
+    P_a = pred.prepare(rng.normal(size=(1500, 3)) * [0.04, 0.04, 0.05], "a", "action")
+    P_b = pred.prepare(rng.normal(size=(1500, 3)) * [0.1, 0.1, 0.2] + 0.3, "b", "anchor")
+    T_fast = pred.run(P_a, P_b, None)
+    embeds = [m for m in pred.net.modules() if isinstance(m, DGCNN)]
+    assert len(embeds) == 2
+    for m in embeds:
+        m.kernels = "portable"
+    T_port = pred.run(P_a, P_b, None)
+    assert np.abs(T_port - T_fast).max() < 1e-4, np.abs(T_port - T_fast).max()
