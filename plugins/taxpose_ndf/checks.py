@@ -1,11 +1,21 @@
 """What a trial and a demo share: the start-pose sampling and the physics checks of grasp and place.
 
-Protocol (``../shared/notes/ndf-protocol.md``): grasp = pre-grasp 0.10 m back along the approach axis, move
-in, close with velocity control and force 50, success if a finger is within 2 mm of the object after 0.8 s;
-a lift test (0.15 m up, the object must follow) is the stricter second figure. Place = teleport (object-table
-collisions off), 480 steps, success if the object touches the rack or slab; the penetration at the moment of
-teleport is recorded; the strict figure asks that a mug still hangs on the peg, a bowl or bottle stands
-upright on the slab.
+Protocol ``ndf-original-v1`` (the original's ``evaluate_ndf.py`` and ``eval_gen_utils.py``):
+- arbitrary start: roll, pitch, yaw ~ U(-60°, 60°) (bowl, bottle: yaw 0) as extrinsic xyz Euler angles give
+  the orientation of the MESH FILE's frame (y up, as ShapeNet), with no upright rotation first; then a world
+  yaw ~ U(-180°, 180°) about the object's position; held there (z = 1.15) by a fixed world constraint. The
+  object's up axis starts 30°–150° from vertical (cos tilt = sin(roll) cos(pitch)), 90° on average.
+- grasp: pre-grasp 0.10 m back along the approach axis, move in with the robot-object and robot-table
+  collisions off, turn robot-object collisions on, wait 0.8 s, close the fingers (velocity control, force 50,
+  0.2 s), remove the mid-air hold, wait 0.8 s, turn the object-table collisions off, wait 0.8 s: success if a
+  finger pad is within 2 mm of the object (``object_is_still_grasped``): the fingers alone hold it.
+  Then (not part of Grasp) the lift: 0.15 m up, still within 2 mm and raised > 0.075 m.
+Protocol ``taxpose-v0-easy`` (the earlier one): the arbitrary angles applied to the upright frame (tilt
+0°–75°); the fingers close with collisions on, and a pad within 2 mm right after closing counts, while the
+hold or the table still carries the object.
+Place (both) = teleport (object-table collisions off), 480 steps, success if the object touches the rack or
+slab; the penetration at the moment of teleport is recorded; the strict figure asks that a mug still hangs on
+the peg, a bowl or bottle stands upright on the slab.
 """
 
 from __future__ import annotations
@@ -14,7 +24,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from taxpose_ndf.scene import (DROP_Z, PEG_BASE, PEG_DIR, PEG_LENGTH, PEG_RADIUS, POST_RADIUS, SLAB_TOP, pose)
+from taxpose_ndf.scene import (DEFAULT_PROTOCOL, DROP_Z, PEG_BASE, PEG_DIR, PEG_LENGTH, PEG_RADIUS, POST_RADIUS,
+                               PROTOCOLS, pose)
 
 START = {  # x range, y range, scale range
     "mug": ((0.475, 0.5), (-0.275, 0.0), (0.175, 0.35)),
@@ -23,6 +34,11 @@ START = {  # x range, y range, scale range
 }
 SETTLE_STEPS, PLACE_STEPS, PRE_GRASP, LIFT = 360, 480, 0.10, 0.15
 APPROACH_STEPS, LIFT_STEPS = 120, 240
+WAIT_STEPS, CLOSE_STEPS_V1 = 192, 48  # ndf-original-v1: each of its three 0.8 s waits; the 0.2 s close
+# The original closes at -1 m/s with force 50; at 240 Hz that is 4 mm a step, past a 3 mm bowl wall, so here
+# each finger closes at 0.25 m/s: the 8 cm opening is closed within the same 0.2 s, 1 mm a step.
+CLOSE_SPEED_V1 = 0.25
+TILT_BINS = tuple(range(0, 181, 30))  # start-tilt bins (degrees): 0-30, 30-60, ..., 150-180
 PENETRATES = 0.01  # a failed place that started this deep in the anchor is counted as "penetrates"
 
 
@@ -45,9 +61,14 @@ class Start:
     held: bool
 
 
-def sample_start(category: str, mode: str, rng: np.random.Generator) -> Start:
+def sample_start(category: str, mode: str, rng: np.random.Generator, protocol: str = DEFAULT_PROTOCOL) -> Start:
     """Upright: a random yaw, dropped from z = 1.15 (then settled). Arbitrary: roll, pitch, yaw in
-    ±60° (bowl, bottle: yaw 0) then a random world yaw, held at z = 1.15."""
+    ±60° (bowl, bottle: yaw 0) then a random world yaw, held at z = 1.15; ndf-original-v1 applies the angles
+    to the mesh file's frame (y up), taxpose-v0-easy to the upright frame (module doc)."""
+    from taxpose_ndf.objects import UPRIGHT_R
+
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     (x0, x1), (y0, y1), (s0, s1) = START[category]
     x, y, s = rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(s0, s1)
     if mode == "upright":
@@ -57,7 +78,20 @@ def sample_start(category: str, mode: str, rng: np.random.Generator) -> Start:
         if category != "mug":
             yaw = 0.0
         R = rot_z(rng.uniform(-np.pi, np.pi)) @ euler_xyz(roll, pitch, yaw)
+        if protocol == "ndf-original-v1":  # R is the file frame's orientation: the upright frame's is R Rx(90°)^T
+            R = R @ UPRIGHT_R.T
     return Start(float(s), pose(R, [x, y, DROP_Z]), mode != "upright")
+
+
+def start_tilt_deg(T: np.ndarray) -> float:
+    """The angle (degrees) between the object's own up axis (its upright frame's z, the file's y) and world +z."""
+    return float(np.degrees(np.arccos(np.clip(np.asarray(T)[2, 2], -1.0, 1.0))))
+
+
+def tilt_bin(tilt_deg: float) -> str:
+    """The name of the 30° start-tilt bin holding ``tilt_deg`` ("0-30", ..., "150-180")."""
+    k = min(int(tilt_deg // 30), len(TILT_BINS) - 2)
+    return f"{TILT_BINS[k]}-{TILT_BINS[k + 1]}"
 
 
 def start_object(scene, asset, start: Start) -> int | None:
@@ -76,8 +110,8 @@ def start_object(scene, asset, start: Start) -> int | None:
 
 @dataclass
 class GraspResult:
-    grasp: bool  # a finger pad within 2 mm after closing (the protocol's figure)
-    lift: bool  # still held and raised after a 0.15 m lift
+    grasp: bool  # the protocol's check (ndf-original-v1: a pad within 2 mm once the fingers alone hold it)
+    lift: bool  # grasp, then still held and raised after a 0.15 m lift
     ik_error: float  # hand pose error at the pre-grasp (m + 0.1 rad)
 
     def to_dict(self) -> dict:
@@ -85,22 +119,51 @@ class GraspResult:
 
 
 def run_grasp(scene, T_hand: np.ndarray, constraint: int | None = None) -> GraspResult:
-    """Pre-grasp, approach, close, check; then release the hold, lift and check again."""
+    """Pre-grasp, approach, close, check (the sequence of ``scene.protocol``, module doc); then lift."""
     robot, p = scene.robot, scene.p
     T_pre = T_hand.copy()
     T_pre[:3, 3] -= PRE_GRASP * T_hand[:3, 2]
     err = robot.teleport(T_pre)
-    robot.move_to(T_hand, APPROACH_STEPS, scene)
-    robot.close(scene)
-    grasp = robot.pads_near(scene.object, 0.002)
-    if constraint is not None:
-        p.removeConstraint(constraint, physicsClientId=scene.cid)
+    if scene.protocol == "taxpose-v0-easy":
+        robot.move_to(T_hand, APPROACH_STEPS, scene)
+        robot.close(scene)
+        grasp = robot.pads_near(scene.object, 0.002)
+        if constraint is not None:
+            p.removeConstraint(constraint, physicsClientId=scene.cid)
+    else:
+        _robot_collisions(scene, False)
+        robot.move_to(T_hand, APPROACH_STEPS, scene)
+        _robot_collisions(scene, True, table=False)
+        robot.hold_still()
+        scene.step(WAIT_STEPS)
+        robot.close(scene, CLOSE_STEPS_V1, CLOSE_SPEED_V1)
+        if constraint is not None:
+            p.removeConstraint(constraint, physicsClientId=scene.cid)
+        scene.step(WAIT_STEPS)
+        p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 0, physicsClientId=scene.cid)
+        scene.step(WAIT_STEPS)
+        grasp = robot.pads_near(scene.object, 0.002)
     z0 = scene.object_pose()[2, 3]
     T_up = robot.hand_pose()
     T_up[2, 3] += LIFT
     robot.move_to(T_up, LIFT_STEPS, scene)
     lifted = scene.object_pose()[2, 3] - z0 > 0.5 * LIFT
-    return GraspResult(bool(grasp), bool(grasp and lifted and robot.pads_near(scene.object, 0.002)), float(err))
+    lift = bool(grasp and lifted and robot.pads_near(scene.object, 0.002))
+    if scene.protocol != "taxpose-v0-easy":  # back to the scene's normal collisions for what follows
+        p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 1, physicsClientId=scene.cid)
+        _robot_collisions(scene, True)
+    return GraspResult(bool(grasp), lift, float(err))
+
+
+def _robot_collisions(scene, on: bool, table: bool = True) -> None:
+    """Turn the collisions between every robot link and the object (and, with ``table``, the table's base
+    and its rack/slab link) on or off, as the original does around its approach."""
+    p, c = scene.p, scene.cid
+    for link in range(-1, p.getNumJoints(scene.robot.body, physicsClientId=c)):
+        p.setCollisionFilterPair(scene.robot.body, scene.object, link, -1, int(on), physicsClientId=c)
+        if table:
+            for table_link in (-1, 0):
+                p.setCollisionFilterPair(scene.robot.body, scene.table, link, table_link, int(on), physicsClientId=c)
 
 
 @dataclass
@@ -155,6 +218,6 @@ def strict_place(scene, category: str) -> bool:
         return any(on_peg(c[6]) for c in contacts)
     T = scene.object_pose()
     upright = T[2, 2] > np.cos(np.radians(20))
-    on_top = any(c[6][2] > SLAB_TOP - 0.003 for c in contacts)
+    on_top = any(c[6][2] > scene.slab_top - 0.003 for c in contacts)
     off_table = not scene.touching(scene.table, -1, 0.002) and not scene.touching(scene.plane, -1, 0.002)
     return bool(upright and on_top and off_table)

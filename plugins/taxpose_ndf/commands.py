@@ -77,11 +77,15 @@ def evaluate(
                                        "and release it (Overall_mp); costs ~3 s a trial."),
     hold: str = typer.Option("constraint", "--hold", help="How the hand holds the object while carrying it: "
                              "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
+    protocol: str = typer.Option("ndf-original-v1", "--protocol",
+                                 help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
+                                      "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
 ):
     """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall, overall_mp).
 
-    Grasp: the predicted hand pose, pre-grasp 0.10 m back, approach, close; success if a finger pad is within
-    2 mm of the object (a lift test is the stricter second figure). Place: the object teleported to the
+    Grasp (ndf-original-v1): the predicted hand pose, pre-grasp 0.10 m back, approach, close, release the
+    mid-air hold, turn the table off; success if a finger pad is still within 2 mm of the object (a lift test
+    is a second figure). Place: the object teleported to the
     predicted pose; success if it touches the rack/slab after 2 s. Executed place (with --executed, the
     default): the grasped object carried along a planned path (OMPL + FCL on meshes from the clouds) to the
     predicted pose and released; success if after 4 s it touches the rack/slab and not the table or floor.
@@ -105,6 +109,10 @@ def evaluate(
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
     if hold not in ("constraint", "friction"):
         raise TaxposeError("--hold", f"{hold!r}; expected constraint or friction")
+    from taxpose_ndf.scene import PROTOCOLS
+
+    if protocol not in PROTOCOLS:
+        raise TaxposeError("--protocol", f"{protocol!r}; expected {' or '.join(PROTOCOLS)}")
     ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
     grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
     place_model = place_model or shipped_model(f"ndf.{object}_place")
@@ -113,7 +121,8 @@ def evaluate(
     settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
-                "device": device, "precision": precision, "executed": executed, "hold": hold, "model_info": info}
+                "device": device, "precision": precision, "executed": executed, "hold": hold, "protocol": protocol,
+                "model_info": info}
     if render:
         render.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)
@@ -130,7 +139,7 @@ def evaluate(
 def _table(console, r: dict) -> None:
     from rich.table import Table
 
-    t = Table(title=f"{r['task']} ({r['pose']}, {r['trials']} trials, seed {r['seed']})")
+    t = Table(title=f"{r['task']} ({r['pose']}, {r['trials']} trials, seed {r['seed']}, {r['protocol']})")
     for col in ("metric", "value"):
         t.add_column(col)
     mp = r.get("overall_mp") is not None
@@ -149,3 +158,11 @@ def _table(console, r: dict) -> None:
     extra = f" (executed place {r['executed']['seconds_mean']:.1f} s of it)" if mp else ""
     t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s{extra}")
     console.print(t)
+    s = r["start_tilt_deg"]
+    tilt = Table(title=f"by start tilt (deg; mean {s['mean']:.0f}, range {s['min']:.0f}-{s['max']:.0f})")
+    for col in ("start tilt", "trials", "grasp", "place", "overall"):
+        tilt.add_column(col)
+    for name, b in r["by_start_tilt"].items():
+        cells = ["-" if b[k] is None else f"{b[k]:.2f}" for k in ("grasp", "place", "overall")]
+        tilt.add_row(name, str(b["trials"]), *cells)
+    console.print(tilt)

@@ -13,7 +13,8 @@ import numpy as np
 
 from taxpose_ndf.checks import rot_z, run_grasp, run_place, sample_start, start_object
 from taxpose_ndf.robot import GRASP_OFFSET
-from taxpose_ndf.scene import CLOUD_POINTS, PEG_DIR, PEG_RADIUS, PEG_TIP, SLAB_CENTRE, SLAB_TOP, pose, sample_cloud
+from taxpose_ndf.scene import (CLOUD_POINTS, DEFAULT_PROTOCOL, PEG_DIR, PEG_RADIUS, PEG_TIP, SLAB_CENTRE, SLAB_TOP, pose,
+                               sample_cloud)
 
 ANCHOR = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 MAX_ATTEMPTS = 25
@@ -61,8 +62,9 @@ def estimate_geometry(asset) -> dict:
     return g
 
 
-def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """The object's upright-frame pose (world) in its place demo."""
+def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator,
+                 protocol: str = DEFAULT_PROTOCOL) -> np.ndarray:
+    """The object's upright-frame pose (world) in its place demo (a bowl or bottle on ``protocol``'s slab)."""
     s = scale
     if asset.category == "mug":
         axis = np.r_[geometry["axis_xy"], 0.0]
@@ -81,8 +83,8 @@ def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator) 
         t = on_axis + up * (PEG_RADIUS + 0.001) - R @ (s * np.array(geometry["handle_far"]))
         return pose(R, t)
     R = rot_z(rng.uniform(-np.pi, np.pi))  # upright on the slab, any yaw
-    xy = np.array(SLAB_CENTRE) + rng.uniform(-0.03, 0.03, 2) * [1.0, 0.3]
-    t = np.r_[xy, SLAB_TOP + 0.001 - s * asset.lo[2]] - R @ (s * np.r_[geometry["axis_xy"], 0.0])
+    xy = np.array(SLAB_CENTRE[protocol]) + rng.uniform(-0.03, 0.03, 2) * [1.0, 0.3]
+    t = np.r_[xy, SLAB_TOP[protocol] + 0.001 - s * asset.lo[2]] - R @ (s * np.r_[geometry["axis_xy"], 0.0])
     return pose(R, t)
 
 
@@ -139,7 +141,7 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train", gripp
     if phase == "place":
         if category == "mug" and "handle_far" not in geometry:
             return None, "no handle found"
-        T = place_target(asset, geometry, start.scale, rng)
+        T = place_target(asset, geometry, start.scale, rng, scene.protocol)
         scene.add_object(asset, start.scale, T)
         clouds = scene.capture()
         if min(len(clouds["object"]), len(clouds["anchor"])) < CLOUD_POINTS:

@@ -14,6 +14,10 @@ for the executed place, so the teleport's figures do not depend on the option.
 With ``settings["oracle"]`` the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
 for the two models' predictions (no checkpoints are loaded): a check of the frames and of the benchmark's
 physics, whose figures are the ceiling a model can reach.
+``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
+picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.
+Each trial records ``start_tilt_deg``, the angle between the object's own up axis and world +z at the start;
+the summary gives success by 30° start-tilt bins (``by_start_tilt``).
 """
 
 from __future__ import annotations
@@ -24,12 +28,19 @@ from pathlib import Path
 
 import numpy as np
 
-from taxpose_ndf.checks import run_grasp, run_place, sample_start, start_object
+from taxpose_ndf.checks import TILT_BINS, run_grasp, run_place, sample_start, start_object, start_tilt_deg, tilt_bin
 from taxpose_ndf.demos import ANCHOR
 from taxpose_ndf.execute import EXECUTED_KINDS
-from taxpose_ndf.scene import CLOUD_POINTS, sample_cloud
+from taxpose_ndf.scene import CLOUD_POINTS, DEFAULT_PROTOCOL, sample_cloud
 
 THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)
+GRASP_DEFINITION = {
+    "ndf-original-v1": "close (force 50, 0.2 s), remove the mid-air hold, wait 0.8 s, turn the object-table "
+                       "collisions off, wait 0.8 s: a finger pad within 2 mm of the object (the fingers alone "
+                       "hold it)",
+    "taxpose-v0-easy": "a finger pad within 2 mm of the object 0.8 s after closing (force 50), while the hold "
+                       "or the table may still carry it",
+}
 MAX_REDRAWS = 20
 PLACE_KINDS = ("penetrates", "falls", "misses")
 ORACLE_STREAM, PLAN_STREAM = 1, 2  # extra words of a trial's seed sequence (its own rng is left as it was)
@@ -59,7 +70,8 @@ def _init(settings: dict) -> None:
         torch.set_num_threads(1)
     c = settings["object"]
     _state.clear()
-    _state.update(settings=settings, scene=Scene(ANCHOR[c], settings["width"], settings["height"]),
+    scene = Scene(ANCHOR[c], settings["width"], settings["height"], settings.get("protocol", DEFAULT_PROTOCOL))
+    _state.update(settings=settings, scene=scene,
                   library=ObjectLibrary(c, settings["objects"]))
     if not settings.get("oracle"):
         _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
@@ -87,7 +99,7 @@ def oracle_poses(rec: dict, T_obj: np.ndarray, H0: np.ndarray) -> tuple[np.ndarr
     geometry = asset.geometry or estimate_geometry(asset)
     rng = np.random.default_rng(trial_seed(rec, ORACLE_STREAM))
     T_grasp = grasp_target(asset, geometry, rec["scale"], T_obj) @ np.linalg.inv(H0)
-    T_place = place_target(asset, geometry, rec["scale"], rng) @ np.linalg.inv(T_obj)
+    T_place = place_target(asset, geometry, rec["scale"], rng, _state["scene"].protocol) @ np.linalg.inv(T_obj)
     return T_grasp, T_place
 
 
@@ -98,13 +110,14 @@ def draw_trial(index: int):
     for attempt in range(MAX_REDRAWS):
         rng = np.random.default_rng([s["seed"], index, attempt])
         instance = ids[rng.integers(len(ids))]
-        start = sample_start(s["object"], s["pose"], rng)
+        start = sample_start(s["object"], s["pose"], rng, scene.protocol)
         scene.reset()
         hold = start_object(scene, library.get(instance), start)
         clouds = scene.capture()
         if len(clouds["object"]) >= CLOUD_POINTS:
             record = {"trial": index, "attempts": attempt + 1, "instance": instance, "scale": start.scale,
-                      "start": start.T.tolist(), "points": {k: len(v) for k, v in clouds.items()}}
+                      "start": start.T.tolist(), "start_tilt_deg": start_tilt_deg(scene.object_pose()),
+                      "points": {k: len(v) for k, v in clouds.items()}}
             return rng, record, clouds, hold
     from taxpose_cli.errors import TaxposeError
 
@@ -182,7 +195,17 @@ def summarize(records: list[dict], settings: dict) -> dict:
     mean = lambda a: float(a.mean()) if n else 0.0  # noqa: E731
     outcomes = Counter(r["outcome"] for r in records)
     c = settings["object"]
+    bins = [tilt_bin(r["start_tilt_deg"]) for r in records]
+    by_tilt = {}
+    for lo, hi in zip(TILT_BINS, TILT_BINS[1:]):
+        name = f"{lo}-{hi}"
+        m = np.array([b == name for b in bins], dtype=bool)
+        k = int(m.sum())
+        by_tilt[name] = {"trials": k, **({key: float(a[m].mean()) for key, a in
+                                         (("grasp", g), ("place", pl), ("overall", g & pl))} if k else
+                                        {"grasp": None, "place": None, "overall": None})}
     out = {
+        "protocol": settings.get("protocol", DEFAULT_PROTOCOL),
         "task": f"ndf.{c}", "tasks": {"grasp": f"ndf.{c}_grasp", "place": f"ndf.{c}_place"}, "object": c,
         "pose": settings["pose"], "trials": n, "seed": settings["seed"],
         "grasp": mean(g), "place": mean(pl), "overall": mean(g & pl),
@@ -194,9 +217,18 @@ def summarize(records: list[dict], settings: dict) -> dict:
         "failures": {k: outcomes.get(k, 0) for k in ("no_grasp", *PLACE_KINDS)},
         "place_outcomes": {k: sum(r["place_kind"] == k for r in records) for k in ("success", *PLACE_KINDS)},
         "redrawn": int(sum(r["attempts"] - 1 for r in records)),
+        "start_tilt_deg": {"mean": float(np.mean([r["start_tilt_deg"] for r in records])) if n else None,
+                           "min": float(min(r["start_tilt_deg"] for r in records)) if n else None,
+                           "max": float(max(r["start_tilt_deg"] for r in records)) if n else None},
+        "by_start_tilt": by_tilt,
         "definitions": {
-            "grasp": "a finger pad within 2 mm of the object 0.8 s after closing (force 50)",
-            "lift": "grasp, and the object rose more than 0.075 m in a 0.15 m lift, still within 2 mm",
+            "protocol": "ndf-original-v1: the original NDF benchmark's starts, grasp check and slab; "
+                        "taxpose-v0-easy: this project's earlier, easier one (see the plugin README)",
+            "grasp": GRASP_DEFINITION[settings.get("protocol", DEFAULT_PROTOCOL)],
+            "lift": "grasp, then after a 0.15 m lift the object rose more than 0.075 m and a pad is still within "
+                    "2 mm (the hand's motion, not only gravity, must not shake it out)",
+            "start_tilt_deg": "per trial: the angle between the object's own up axis and world +z at the start; "
+                              "by_start_tilt: grasp, place, overall over the trials in each 30-degree bin",
             "place": "the object touches the rack/slab 480 steps after the teleport (table collisions off)",
             "place_strict": "mug: touching the peg; bowl/bottle: upright on the slab, off the table and floor",
             "place_at": "place and penetration at the teleport <= t (m)",

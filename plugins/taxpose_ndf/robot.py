@@ -136,12 +136,18 @@ class Robot:
         for j, (q, dq) in zip(ARM, saved):
             self.p.resetJointState(self.body, j, q, dq, physicsClientId=self.cid)
 
-    def close(self, scene, steps: int = CLOSE_STEPS) -> None:
-        """Close both fingers with velocity control and force 50 for ``steps`` steps (arm holding still)."""
+    def hold_still(self) -> None:
+        """Hold the arm where it is (position control)."""
         p = self.p
         p.setJointMotorControlArray(self.body, ARM, p.POSITION_CONTROL, targetPositions=list(self.joints()),
                                     forces=[240.0] * 7, physicsClientId=self.cid)
-        p.setJointMotorControlArray(self.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-0.1] * 2,
+
+    def close(self, scene, steps: int = CLOSE_STEPS, speed: float = 0.1) -> None:
+        """Close both fingers with velocity control (``speed`` m/s each) and force 50 for ``steps`` steps, the
+        arm holding still; the motors keep closing afterwards."""
+        p = self.p
+        self.hold_still()
+        p.setJointMotorControlArray(self.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-speed] * 2,
                                     forces=[CLOSE_FORCE] * 2, physicsClientId=self.cid)
         scene.step(steps)
 

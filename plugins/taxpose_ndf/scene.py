@@ -4,6 +4,17 @@ Constants are those of ``../shared/notes/ndf-protocol.md``. World frame: z up, m
 of 1/240 s; everything is step-based (no wall-clock bounds), so a scene rebuilt with the same seed replays
 exactly. Object poses are 4x4 transforms of the object's *upright* frame (see :mod:`taxpose_ndf.objects`)
 acting on column vectors, p_world = R p_upright + t.
+
+Protocols (``PROTOCOLS``): ``ndf-original-v1`` (the default) is the original NDF benchmark as its code has it
+(``evaluate_ndf.py``, ``eval_gen_utils.py``, ``table_shelf.urdf``); ``taxpose-v0-easy`` is this project's earlier,
+easier version (a 0.30 x 0.15 m slab seen whole, friction 0.5; the arbitrary tilt applied to the upright frame;
+the grasp checked while the hold still carries the object), kept only to compare with old figures.
+The slab of ``ndf-original-v1`` is ``table_shelf.urdf``'s shelf link: the inverted-L mesh ``shelf_back.stl``
+(x +-0.15, a 0.01 m wall at y in [-0.01, 0] from z = 0 to 0.225, a 0.01 m plate over y in [0, 0.14]) with
+collision scale (1.0, 0.75, 0.5) and visual scale (0.75, 0.75, 0.5), both times the table's ``globalScaling``
+0.9, on the table at (0.5, 0, 0.4) yawed +90 deg, the shelf joint at (-0.5, 0.125, 0.625) yawed -1.57 rad.
+PyBullet gives a URDF mesh without ``concave="yes"`` its convex hull as collision shape, so the physics holds
+a 0.27 x 0.10 m plate on a solid wedge under it, while the cameras see the L at 0.2025 x 0.10 m.
 """
 
 from __future__ import annotations
@@ -19,7 +30,24 @@ PEG_LENGTH = (1.226 - PEG_BASE_Z) / PEG_DIR[2]  # from the post's axis to the ti
 PEG_BASE = np.array([POST_XY[0], POST_XY[1], PEG_BASE_Z])
 PEG_TIP = PEG_BASE + PEG_LENGTH * PEG_DIR
 RACK_FRICTION = 0.2
-SLAB_CENTRE, SLAB_SIZE, SLAB_TOP, SLAB_T = (0.3875, -0.41), (0.30, 0.15), TABLE_TOP + 0.10, 0.01
+PROTOCOLS = ("ndf-original-v1", "taxpose-v0-easy")
+DEFAULT_PROTOCOL = PROTOCOLS[0]
+TABLE_FRICTION = {"ndf-original-v1": 1.0, "taxpose-v0-easy": 0.5}  # table_{rack,shelf}.urdf: 1.0
+SLAB_FRICTION = {"ndf-original-v1": 0.2, "taxpose-v0-easy": 0.5}  # table_shelf.urdf's shelf link: 0.2
+# ndf-original-v1: the shelf mesh (raw, metres) and where table_shelf.urdf puts it
+SHELF_X, SHELF_WALL_Y, SHELF_PLATE_Y, SHELF_PLATE_Z = 0.15, (-0.01, 0.0), (0.0, 0.14), (0.215, 0.225)
+TABLE_SCALING = 0.9
+SHELF_COLLISION_SCALE = tuple(TABLE_SCALING * k for k in (1.0, 0.75, 0.5))
+SHELF_VISUAL_SCALE = tuple(TABLE_SCALING * k for k in (0.75, 0.75, 0.5))
+SHELF_ORIGIN = (0.5 - TABLE_SCALING * 0.125, 0.0 - TABLE_SCALING * 0.5, 0.4 + TABLE_SCALING * 0.625)
+SHELF_YAW = np.pi / 2 - 1.57
+SLAB_TOP_V1 = SHELF_ORIGIN[2] + SHELF_PLATE_Z[1] * SHELF_COLLISION_SCALE[2]  # 1.0634
+SLAB_CENTRE_V1 = (SHELF_ORIGIN[0],  # the middle of the plate's top (wall included), as seen and as held
+                  SHELF_ORIGIN[1] + (SHELF_WALL_Y[0] + SHELF_PLATE_Y[1]) / 2 * SHELF_COLLISION_SCALE[1])
+# taxpose-v0-easy: a 0.30 x 0.15 box plate on a thin back wall, the same for the cameras and the physics
+SLAB_CENTRE_V0, SLAB_SIZE_V0, SLAB_TOP_V0, SLAB_T_V0 = (0.3875, -0.41), (0.30, 0.15), TABLE_TOP + 0.10, 0.01
+SLAB_CENTRE = {"ndf-original-v1": SLAB_CENTRE_V1, "taxpose-v0-easy": SLAB_CENTRE_V0}
+SLAB_TOP = {"ndf-original-v1": SLAB_TOP_V1, "taxpose-v0-easy": SLAB_TOP_V0}
 OBJECT_MASS, OBJECT_FRICTION, OBJECT_DAMPING, DROP_Z = 0.01, 0.5, 5.0, 1.15
 CAM_TARGET, CAM_DISTANCE, CAM_PITCH, CAM_YAWS, CAM_FOV = (0.5, 0.0, 1.1), 0.9, -25.0, (20, 160, 210, 330), 60.0
 NEAR, FAR = 0.01, 10.0
@@ -48,13 +76,16 @@ def pose(R: np.ndarray, t) -> np.ndarray:
 class Scene:
     """One PyBullet client holding one NDF scene; :meth:`reset` rebuilds it from nothing."""
 
-    def __init__(self, anchor: str, width: int = 640, height: int = 480):
+    def __init__(self, anchor: str, width: int = 640, height: int = 480, protocol: str = DEFAULT_PROTOCOL):
         import pybullet as p
         import pybullet_data
 
         if anchor not in ("rack", "slab"):
             raise ValueError(f"anchor must be rack or slab, got {anchor!r}")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
         self.p, self.anchor, self.width, self.height = p, anchor, width, height
+        self.protocol = protocol
         self.cid = p.connect(p.DIRECT)
         self.data = pybullet_data.getDataPath()
         self.views = [p.computeViewMatrixFromYawPitchRoll(CAM_TARGET, CAM_DISTANCE, yaw, CAM_PITCH, 0, 2)
@@ -112,14 +143,27 @@ class Scene:
                      (p.GEOM_CYLINDER, [0, 0, 0], POST_RADIUS, post_len, [0, 0, plate_h + post_len / 2], I),
                      (p.GEOM_CYLINDER, [0, 0, 0], PEG_RADIUS, PEG_LENGTH, peg_centre.tolist(),
                       quat_of(_rot_x(np.radians(40))))]
-        else:  # an inverted L: a plate on a thin back wall
-            origin = (SLAB_CENTRE[0], SLAB_CENTRE[1], TABLE_TOP)
-            wall_h = SLAB_TOP - SLAB_T - TABLE_TOP
-            parts = [(p.GEOM_BOX, [SLAB_SIZE[0] / 2, SLAB_SIZE[1] / 2, SLAB_T / 2], 0, 0,
-                      [0, 0, SLAB_TOP - SLAB_T / 2 - TABLE_TOP], I),
-                     (p.GEOM_BOX, [SLAB_SIZE[0] / 2, SLAB_T / 2, wall_h / 2], 0, 0,
-                      [0, -SLAB_SIZE[1] / 2 + SLAB_T / 2, wall_h / 2], I)]
+        else:  # taxpose-v0-easy's slab: an inverted L of two boxes, a plate on a thin back wall
+            origin = (SLAB_CENTRE_V0[0], SLAB_CENTRE_V0[1], TABLE_TOP)
+            wall_h = SLAB_TOP_V0 - SLAB_T_V0 - TABLE_TOP
+            parts = [(p.GEOM_BOX, [SLAB_SIZE_V0[0] / 2, SLAB_SIZE_V0[1] / 2, SLAB_T_V0 / 2], 0, 0,
+                      [0, 0, SLAB_TOP_V0 - SLAB_T_V0 / 2 - TABLE_TOP], I),
+                     (p.GEOM_BOX, [SLAB_SIZE_V0[0] / 2, SLAB_T_V0 / 2, wall_h / 2], 0, 0,
+                      [0, -SLAB_SIZE_V0[1] / 2 + SLAB_T_V0 / 2, wall_h / 2], I)]
         return origin, parts
+
+    def _shelf_shapes(self) -> tuple[int, int]:
+        """ndf-original-v1's slab link: (collision, visual) shapes of the shelf mesh, in the link's frame.
+        Collision: the convex hull of its vertices at the collision scale (what PyBullet makes of the URDF's
+        convex mesh); visual: the L's triangles at the visual scale."""
+        p, c = self.p, self.cid
+        verts, tris = shelf_mesh()
+        col = p.createCollisionShape(p.GEOM_MESH, vertices=verts.tolist(), meshScale=SHELF_COLLISION_SCALE,
+                                     physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(), indices=tris.reshape(-1).tolist(),
+                                  meshScale=SHELF_VISUAL_SCALE, rgbaColor=[1.0, 1.0, 0.94, 1],
+                                  physicsClientId=c)
+        return col, vis
 
     def _table(self) -> int:
         p, c = self.p, self.cid
@@ -127,17 +171,30 @@ class Scene:
         centre = [(TABLE_X[0] + TABLE_X[1]) / 2, 0.0, TABLE_TOP - half[2]]
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.8, 0.75, 1], physicsClientId=c)
-        origin, parts = self.anchor_parts()
+        if self.anchor == "slab" and self.protocol == "ndf-original-v1":
+            link_col, link_vis = self._shelf_shapes()
+            origin, orientation = SHELF_ORIGIN, quat_of(_rot_z(SHELF_YAW))
+        else:
+            origin, parts = self.anchor_parts()
+            link_col, link_vis, orientation = self._shapes(parts, False), self._shapes(parts, True), [0, 0, 0, 1]
         body = p.createMultiBody(0, col, vis, centre, linkMasses=[0],
-                                 linkCollisionShapeIndices=[self._shapes(parts, False)],
-                                 linkVisualShapeIndices=[self._shapes(parts, True)],
+                                 linkCollisionShapeIndices=[link_col], linkVisualShapeIndices=[link_vis],
                                  linkPositions=[(np.array(origin) - centre).tolist()],
-                                 linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
+                                 linkOrientations=[orientation], linkInertialFramePositions=[[0, 0, 0]],
                                  linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
                                  linkJointTypes=[p.JOINT_FIXED], linkJointAxis=[[0, 0, 0]], physicsClientId=c)
-        p.changeDynamics(body, 0, lateralFriction=RACK_FRICTION if self.anchor == "rack" else 0.5,
-                         physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=TABLE_FRICTION[self.protocol], physicsClientId=c)
+        p.changeDynamics(body, 0, lateralFriction=RACK_FRICTION if self.anchor == "rack"
+                         else SLAB_FRICTION[self.protocol], physicsClientId=c)
         return body
+
+    @property
+    def slab_top(self) -> float:
+        return SLAB_TOP[self.protocol]
+
+    @property
+    def slab_centre(self) -> tuple[float, float]:
+        return SLAB_CENTRE[self.protocol]
 
     def add_object(self, asset, scale: float, T_world: np.ndarray) -> int:
         """Add ``asset`` at ``scale`` with its upright frame at ``T_world`` (4x4); returns the body id."""
@@ -222,6 +279,27 @@ def sample_cloud(points: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     if len(points) > 8 * n:
         points = points[np.sort(rng.choice(len(points), 8 * n, replace=False))]
     return farthest_point_sample([points], n, rng)[0]
+
+
+def shelf_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """The shelf's inverted L (raw metres, its link frame): 12 vertices, 20 outward triangles. Its profile in
+    (y, z), extruded over x in +-SHELF_X: the wall's outer face at y = -0.01, the plate's front at y = 0.14."""
+    (w0, w1), (_, y1), (z0, z1) = SHELF_WALL_Y, SHELF_PLATE_Y, SHELF_PLATE_Z
+    profile = [(w0, 0.0), (w1, 0.0), (w1, z0), (y1, z0), (y1, z1), (w0, z1)]  # counter-clockwise in (y, z)
+    n = len(profile)
+    verts = np.array([(x, y, z) for x in (-SHELF_X, SHELF_X) for y, z in profile])
+    # the two L-shaped ends (x = -0.15 faces -x, x = +0.15 faces +x), fanned from the wall's top outer corner
+    fan = [(5, 0, 1), (5, 1, 2), (5, 2, 3), (5, 3, 4)]
+    tris = [(a, c, b) for a, b, c in fan] + [(n + a, n + b, n + c) for a, b, c in fan]
+    for k in range(n):  # the six side faces, from edge k -> k+1 of the profile
+        a, b = k, (k + 1) % n
+        tris += [(a, b, n + b), (a, n + b, n + a)]
+    return verts, np.array(tris, dtype=np.int64)
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def _rot_x(a: float) -> np.ndarray:
