@@ -41,7 +41,8 @@ SHELF_COLLISION_SCALE = tuple(TABLE_SCALING * k for k in (1.0, 0.75, 0.5))
 SHELF_VISUAL_SCALE = tuple(TABLE_SCALING * k for k in (0.75, 0.75, 0.5))
 SHELF_ORIGIN = (0.5 - TABLE_SCALING * 0.125, 0.0 - TABLE_SCALING * 0.5, 0.4 + TABLE_SCALING * 0.625)
 SHELF_YAW = np.pi / 2 - 1.57
-SLAB_TOP_V1 = SHELF_ORIGIN[2] + SHELF_PLATE_Z[1] * SHELF_COLLISION_SCALE[2]  # 1.0634
+HULL_MARGIN = 0.001  # PyBullet's collision margin of a convex mesh: its surface is 1 mm outside the vertices
+SLAB_TOP_V1 = SHELF_ORIGIN[2] + SHELF_PLATE_Z[1] * SHELF_COLLISION_SCALE[2] + HULL_MARGIN  # 1.06475, for the physics
 SLAB_CENTRE_V1 = (SHELF_ORIGIN[0],  # the middle of the plate's top (wall included), as seen and as held
                   SHELF_ORIGIN[1] + (SHELF_WALL_Y[0] + SHELF_PLATE_Y[1]) / 2 * SHELF_COLLISION_SCALE[1])
 # taxpose-v0-easy: a 0.30 x 0.15 box plate on a thin back wall, the same for the cameras and the physics
