@@ -169,6 +169,26 @@ def test_the_slab_is_table_shelf_urdfs():
         scene.close()
 
 
+@pytest.mark.parametrize("category", ["bowl", "bottle"])
+def test_place_demos_stand_on_the_new_slab_and_pass_their_check(category):
+    """Demo generation stays valid: a bowl's or bottle's place demo stands on the plate the physics holds (it
+    passed the strict check, penetration < 1 mm), inside the part of it the cameras see."""
+    from taxpose_ndf.demos import demo_seed, make_demo
+
+    scene = Scene("slab", 320, 240)
+    try:
+        made = [make_demo(scene, ObjectLibrary(category), "place", demo_seed(0, i, 0)) for i in range(3)]
+    finally:
+        scene.close()
+    demos = [d for d, _ in made if d is not None]
+    assert len(demos) == 3, [why for _, why in made]
+    for demo in demos:
+        obj, slab = demo.action_points, demo.anchor_points
+        assert -0.002 < obj[:, 2].min() - 1.06475 < 0.008  # resting on the plate's (physics) top, seen from above
+        assert abs(obj[:, 0].mean() - 0.3875) < 0.05 and -0.46 < obj[:, 1].mean() < -0.35
+        assert np.ptp(slab[:, 0]) < 0.215  # the anchor cloud is the visual slab, not the 0.27 m collision plate
+
+
 # -- results.json ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
