@@ -22,7 +22,8 @@ ANCHORS = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 
 
 SYMMETRIC = ("bowl", "bottle")  # bodies of revolution: a yaw about their axis is invisible in their cloud
-# grasp models that see their anchor leaning any way up to 75° (the arbitrary poses lean up to ~78°): the upright
+# grasp models that see their anchor leaning any way up to 75° (taxpose-v0-easy's arbitrary poses lean up to ~78°,
+# ndf-original-v1's 30-150°: part 3 of issue 13 retrains for that): the upright
 # demos alone never show a rim tipped. A bowl is never spun ("tilt"); a mug is spun to any heading first, as
 # its yawed anchor always was ("yaw_tilt"). The bottle's side grasp is untried with it.
 TILTED_GRASP = {"bowl": "tilt", "mug": "yaw_tilt"}
