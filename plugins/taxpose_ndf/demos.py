@@ -95,8 +95,15 @@ def grasp_target(asset, geometry: dict, scale: float, T_obj: np.ndarray) -> np.n
     axis = np.r_[geometry["axis_xy"], 0.0]
     if asset.category == "bottle":
         centre = R_o @ (s * np.r_[geometry["axis_xy"], geometry["bottom_z"] + 0.6 * geometry["body_height"]]) + t_o
-        a = np.array(BOTTLE_APPROACH)  # horizontal, the same in every demo (the body is symmetric)
-        y = np.cross([0, 0, 1.0], a)
+        # the fingers close (the hand's y) across the body, perpendicular to its axis and to the approach.
+        # Upright (every demo) the approach is BOTTLE_APPROACH, horizontal, the same in every demo (the body is
+        # symmetric); a bottle lying along it (an arbitrary start) is approached from above: whichever of the
+        # two is more across its axis
+        axis = R_o[:, 2]
+        a = max((np.array(BOTTLE_APPROACH), np.array([0.0, 0.0, -1.0])),
+                key=lambda d: np.linalg.norm(np.cross(axis, d)) + 1e-6 * (d[2] == 0))
+        y = np.cross(axis, a)
+        y /= np.linalg.norm(y)
         grasp = centre - a * 0.2 * s * geometry["body_radius"]
         R = np.stack([np.cross(y, a), y, a], 1)
     else:
