@@ -13,7 +13,8 @@ import numpy as np
 
 from taxpose_ndf.checks import rot_z, run_grasp, run_place, sample_start, start_object
 from taxpose_ndf.robot import GRASP_OFFSET
-from taxpose_ndf.scene import CLOUD_POINTS, PEG_DIR, PEG_RADIUS, PEG_TIP, SLAB_CENTRE, SLAB_TOP, pose, sample_cloud
+from taxpose_ndf.scene import (CLOUD_POINTS, DEFAULT_PROTOCOL, PEG_DIR, PEG_RADIUS, PEG_TIP, SLAB_CENTRE, SLAB_TOP, pose,
+                               sample_cloud)
 
 ANCHOR = {"mug": "rack", "bowl": "slab", "bottle": "slab"}
 MAX_ATTEMPTS = 25
@@ -61,8 +62,9 @@ def estimate_geometry(asset) -> dict:
     return g
 
 
-def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """The object's upright-frame pose (world) in its place demo."""
+def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator,
+                 protocol: str = DEFAULT_PROTOCOL) -> np.ndarray:
+    """The object's upright-frame pose (world) in its place demo (a bowl or bottle on ``protocol``'s slab)."""
     s = scale
     if asset.category == "mug":
         axis = np.r_[geometry["axis_xy"], 0.0]
@@ -81,8 +83,8 @@ def place_target(asset, geometry: dict, scale: float, rng: np.random.Generator) 
         t = on_axis + up * (PEG_RADIUS + 0.001) - R @ (s * np.array(geometry["handle_far"]))
         return pose(R, t)
     R = rot_z(rng.uniform(-np.pi, np.pi))  # upright on the slab, any yaw
-    xy = np.array(SLAB_CENTRE) + rng.uniform(-0.03, 0.03, 2) * [1.0, 0.3]
-    t = np.r_[xy, SLAB_TOP + 0.001 - s * asset.lo[2]] - R @ (s * np.r_[geometry["axis_xy"], 0.0])
+    xy = np.array(SLAB_CENTRE[protocol]) + rng.uniform(-0.03, 0.03, 2) * [1.0, 0.3]
+    t = np.r_[xy, SLAB_TOP[protocol] + 0.001 - s * asset.lo[2]] - R @ (s * np.r_[geometry["axis_xy"], 0.0])
     return pose(R, t)
 
 
@@ -93,8 +95,15 @@ def grasp_target(asset, geometry: dict, scale: float, T_obj: np.ndarray) -> np.n
     axis = np.r_[geometry["axis_xy"], 0.0]
     if asset.category == "bottle":
         centre = R_o @ (s * np.r_[geometry["axis_xy"], geometry["bottom_z"] + 0.6 * geometry["body_height"]]) + t_o
-        a = np.array(BOTTLE_APPROACH)  # horizontal, the same in every demo (the body is symmetric)
-        y = np.cross([0, 0, 1.0], a)
+        # the fingers close (the hand's y) across the body, perpendicular to its axis and to the approach.
+        # Upright (every demo) the approach is BOTTLE_APPROACH, horizontal, the same in every demo (the body is
+        # symmetric); a bottle lying along it (an arbitrary start) is approached from above: whichever of the
+        # two is more across its axis
+        axis = R_o[:, 2]
+        a = max((np.array(BOTTLE_APPROACH), np.array([0.0, 0.0, -1.0])),
+                key=lambda d: np.linalg.norm(np.cross(axis, d)) + 1e-6 * (d[2] == 0))
+        y = np.cross(axis, a)
+        y /= np.linalg.norm(y)
         grasp = centre - a * 0.2 * s * geometry["body_radius"]
         R = np.stack([np.cross(y, a), y, a], 1)
     else:
@@ -139,7 +148,7 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train", gripp
     if phase == "place":
         if category == "mug" and "handle_far" not in geometry:
             return None, "no handle found"
-        T = place_target(asset, geometry, start.scale, rng)
+        T = place_target(asset, geometry, start.scale, rng, scene.protocol)
         scene.add_object(asset, start.scale, T)
         clouds = scene.capture()
         if min(len(clouds["object"]), len(clouds["anchor"])) < CLOUD_POINTS:
