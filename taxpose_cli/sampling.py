@@ -8,28 +8,36 @@ from __future__ import annotations
 import numpy as np
 
 
-def farthest_point_sample(clouds: list[np.ndarray], n: int, rng: np.random.Generator) -> np.ndarray:
+def farthest_point_sample(clouds: list[np.ndarray], n: int, rng: np.random.Generator,
+                          start: np.ndarray | None = None) -> np.ndarray:
     """Farthest-point sample ``n`` points from each cloud, batched: list of (K_i, 3) -> (B, n, 3) float32.
 
     Clouds of different sizes are padded by repeating their first point (a duplicate is at distance 0
     from a chosen point, so it is never picked while other points remain). A cloud with fewer than
     ``n`` points keeps all its points and is padded by repeating randomly chosen ones. The start point
-    is random. Vectorised over the batch in numpy on separate x, y, z planes (far faster than torch
-    for this loop of small steps).
+    is random (an index drawn from ``rng``), or ``start`` (B,) indices when given. Vectorised over the
+    batch in numpy on separate x, y, z planes (far faster than torch for this loop of small steps).
+
+    The choice is translation-invariant: distances are computed in float32 on each cloud centred on its
+    float64 mean, so a cloud moved by any vector picks the same points (by index) in the same order.
     """
     B = len(clouds)
     sizes = np.array([len(c) for c in clouds])
     K = int(sizes.max())
     padded = np.empty((B, K, 3), dtype=np.float32)
+    centred = np.empty((B, K, 3), dtype=np.float32)
     for i, c in enumerate(clouds):
         padded[i, : len(c)] = c
         padded[i, len(c):] = c[0]
+        c64 = np.asarray(c, dtype=np.float64)
+        centred[i, : len(c)] = c64 - c64.mean(axis=0)
+        centred[i, len(c):] = centred[i, 0]
     m = min(n, K)
-    x, y, z = (np.ascontiguousarray(padded[..., d]) for d in range(3))  # (B, K) each
+    x, y, z = (np.ascontiguousarray(centred[..., d]) for d in range(3))  # (B, K) each
     ar = np.arange(B)
     dist = np.full((B, K), np.inf, dtype=np.float32)
     chosen = np.empty((B, m), dtype=np.int64)
-    cur = rng.integers(0, sizes)
+    cur = rng.integers(0, sizes) if start is None else np.asarray(start, dtype=np.int64) % sizes
     for j in range(m):
         chosen[:, j] = cur
         cx, cy, cz = x[ar, cur][:, None], y[ar, cur][:, None], z[ar, cur][:, None]

@@ -75,6 +75,8 @@ def evaluate(
     executed: bool = typer.Option(True, "--executed/--no-executed",
                                   help="Also carry each grasped object along a planned path to the predicted pose "
                                        "and release it (Overall_mp); costs ~3 s a trial."),
+    ensemble: int = typer.Option(1, "--ensemble", help="Each prediction combines K farthest-point subsets "
+                                 "(as `taxpose predict --ensemble`)."),
     hold: str = typer.Option("constraint", "--hold", help="How the hand holds the object while carrying it: "
                              "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
 ):
@@ -108,12 +110,14 @@ def evaluate(
     ObjectLibrary(object, objects).ids("test")  # a bad --object / --objects fails before any model loads
     grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
     place_model = place_model or shipped_model(f"ndf.{object}_place")
-    info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed).model_info
+    info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed, ensemble).model_info
             for k, path in (("grasp", grasp_model), ("place", place_model))}
     settings = {"object": object, "pose": pose, "trials": trials, "seed": seed, "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
                 "device": device, "precision": precision, "executed": executed, "hold": hold, "model_info": info}
+    if ensemble != 1:  # absent = 1: results.json of single predictions keep their settings as they were
+        settings["ensemble"] = ensemble
     if render:
         render.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)

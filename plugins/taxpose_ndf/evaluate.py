@@ -36,12 +36,13 @@ ORACLE_STREAM, PLAN_STREAM = 1, 2  # extra words of a trial's seed sequence (its
 _state: dict = {}
 
 
-def load_predictor(path: Path, task: str, device: str = "auto", precision: str = "auto", seed: int = 0):
+def load_predictor(path: Path, task: str, device: str = "auto", precision: str = "auto", seed: int = 0,
+                   ensemble: int = 1):
     """A :class:`taxpose_cli.commands.predict.Predictor` for ``task``; any other task is refused."""
     from taxpose_cli.commands.predict import Predictor
     from taxpose_cli.errors import TaxposeError
 
-    pred = Predictor(Path(path), device, precision, seed, task)
+    pred = Predictor(Path(path), device, precision, seed, task, ensemble)
     if pred.model_info["task"] != task:
         raise TaxposeError(path, f"checkpoint is for task {pred.model_info['task'] or '(none)'!r}, not {task!r}")
     if pred.cfg.model.num_goals:
@@ -62,14 +63,15 @@ def _init(settings: dict) -> None:
     _state.update(settings=settings, scene=Scene(ANCHOR[c], settings["width"], settings["height"]),
                   library=ObjectLibrary(c, settings["objects"]))
     if not settings.get("oracle"):
+        k = settings.get("ensemble", 1)
         _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
-                                           settings["precision"], settings["seed"]),
+                                           settings["precision"], settings["seed"], k),
                       place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
-                                           settings["precision"], settings["seed"]))
+                                           settings["precision"], settings["seed"], k))
 
 
 def _predict(pred, action: np.ndarray, anchor: np.ndarray) -> np.ndarray | None:
-    T = pred.run(pred.prepare(action, "action cloud"), pred.prepare(anchor, "anchor cloud"), None)
+    T = pred.pose(action, anchor, None, "action cloud", "anchor cloud")
     return T if np.isfinite(T).all() else None
 
 

@@ -127,7 +127,7 @@ def load_method(path: Path, method: str, device: str, precision: str, seed: int)
 
     def predict(P_a, P_b, goal):
         g = pr.goal_index(goal) if conditioned else None
-        return pr.run(pr.prepare(P_a, "action", "action"), pr.prepare(P_b, "anchor", "anchor"), g)
+        return pr.pose(P_a, P_b, g)
 
     return _Method(found, predict, pr.goal_names if conditioned else [], pr.model_info, pr.model_info["task"], path)
 

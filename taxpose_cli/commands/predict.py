@@ -25,7 +25,12 @@ def predict(
     pairs: Optional[Path] = typer.Option(None, "--pairs", help="Batch mode: an HDF5 dataset of pairs instead of two clouds."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the farthest-point downsampling."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the farthest-point downsampling (ensemble member j: seed + j)."),
+    ensemble: int = typer.Option(1, "--ensemble", help="Predict on K farthest-point subsets at once (one batch "
+                                 "of K) and combine the K poses: chordal mean of the rotations, mean of the "
+                                 "translations."),
+    combine: str = typer.Option("mean", "--combine", help="How --ensemble combines: mean, or robust (the member "
+                                "farthest from the mean dropped, then the mean of the rest)."),
     task: Optional[str] = typer.Option(None, "--task", help="Refuse a model trained for another task; without "
                                        "--model, use the task's shipped model (e.g. ndf.mug_place)."),
 ):
@@ -36,6 +41,7 @@ def predict(
       taxpose predict mug.ply rack.ply --task ndf.mug_place -o pose.json     (the shipped model)
       taxpose predict mug.ply rack.ply -m model.pt -o - | jq .transform
       taxpose predict --pairs test.h5 -m model.pt -o poses.json
+      taxpose predict mug.ply rack.ply --task ndf.mug_place --ensemble 8 -o pose.json
     """
     from taxpose_cli.errors import TaxposeError
 
@@ -49,7 +55,7 @@ def predict(
         from taxpose_cli.checkpoint import shipped_model
 
         model = shipped_model(task)
-    predictor = Predictor(model, device, precision, seed, task)
+    predictor = Predictor(model, device, precision, seed, task, ensemble, combine)
     if pairs is not None:
         result = predictor.batch(pairs, goal)
     else:
@@ -68,15 +74,79 @@ def _write_json(out: str, result: dict) -> None:
         tmp.write_text(text)
 
 
-class Predictor:
-    """A loaded model and what it needs to predict for clouds of any size."""
+COMBINE_MODES = ("mean", "robust")
 
-    def __init__(self, path: Path, device: str, precision: str, seed: int, task: str | None = None):
+
+def check_ensemble(ensemble: int, combine: str, where: str = "--ensemble") -> None:
+    from taxpose_cli.errors import TaxposeError
+
+    if not isinstance(ensemble, int) or not 1 <= ensemble <= 64:
+        raise TaxposeError(where, f"{ensemble!r}; expected an integer from 1 to 64")
+    if combine not in COMBINE_MODES:
+        raise TaxposeError("--combine", f"{combine!r}; expected one of {', '.join(COMBINE_MODES)}")
+
+
+def mean_rotation(R):
+    """Chordal L2 mean of rotations R (K, 3, 3): the proper rotation nearest (Frobenius) to their sum."""
+    import numpy as np
+
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64).sum(axis=0))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+
+
+def combine_poses(T, points, mode: str = "mean"):
+    """One pose (4, 4) from K poses T (K, 4, 4) of the same cloud ``points`` (P, 3), all float64.
+
+    "mean": the chordal mean of the rotations and the mean of the translations. Computed in the frame the
+    poses are given in; :class:`Predictor` gives them with the action's centroid at the origin, so the mean
+    translation is the mean of where the members put the action's centroid (frame-independent).
+    "robust": the member whose placement of ``points`` is farthest (RMS point distance) from the mean's
+    is dropped and the rest averaged (for K ≥ 3; otherwise the same as "mean").
+    Also returns each member's RMS point distance from the combined pose (m), a spread a user can read.
+    """
+    import numpy as np
+
+    T, points = np.asarray(T, dtype=np.float64), np.asarray(points, dtype=np.float64)
+
+    def mean(sub):
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = mean_rotation(sub[:, :3, :3]), sub[:, :3, 3].mean(axis=0)
+        return out
+
+    def distance(M):  # RMS distance of the points placed by each member from where M puts them
+        placed = points @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]  # (K, P, 3)
+        return np.sqrt(((placed - (points @ M[:3, :3].T + M[:3, 3])) ** 2).sum(-1).mean(-1))
+
+    out = mean(T)
+    if mode == "robust" and len(T) >= 3:
+        keep = np.ones(len(T), dtype=bool)
+        keep[int(np.argmax(distance(out)))] = False
+        out = mean(T[keep])
+    elif mode not in COMBINE_MODES:
+        raise ValueError(f"combine mode {mode!r}")
+    return out, distance(out)
+
+
+class Predictor:
+    """A loaded model and what it needs to predict for clouds of any size.
+
+    :meth:`pose` is the prediction: each cloud is centred on its float64 mean before any rounding (the
+    float32 conversion and the farthest-point sampling see the centred cloud), the network predicts the
+    pose T_c of the centred clouds, and T = Trans(c_B) · T_c · Trans(−c_A) is formed in float64. A cloud
+    moved by a vector gives bit-identical network inputs, so translating the action by a and the anchor
+    by b gives exactly Trans(b) · T · Trans(−a) in every precision (App. B). Goal Flow, which is invariant
+    only to a common translation of both clouds, has both centred on the action's mean.
+    """
+
+    def __init__(self, path: Path, device: str, precision: str, seed: int, task: str | None = None,
+                 ensemble: int = 1, combine: str = "mean"):
         import hashlib
 
         from taxpose_cli.checkpoint import build_model, load_checkpoint
         from taxpose_cli.training import resolve_device, resolve_precision
 
+        check_ensemble(ensemble, combine)
+        self.ensemble, self.combine = ensemble, combine
         data = load_checkpoint(path, task)
         self.net, self.cfg = build_model(data, path)
         self.device = resolve_device(device)
@@ -132,22 +202,78 @@ class Predictor:
             points = farthest_point_sample([points], n, np.random.default_rng(self.seed))[0]
         return torch.as_tensor(points, dtype=torch.float32).unsqueeze(0)
 
-    def run(self, P_a, P_b, goal: int | None):
+    def check(self, points, where):
+        """A (K, 3) float64 cloud checked against the model's k (one-line errors)."""
+        import numpy as np
+
+        from taxpose_cli.errors import TaxposeError
+
+        points = np.asarray(points, dtype=np.float64)
+        k = self.cfg.model.k if self.cfg.model.method == "taxpose" else 1
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise TaxposeError(where, f"expected (K, 3) points, got shape {points.shape}")
+        if len(points) < k:
+            raise TaxposeError(where, f"{len(points)} points, fewer than the model's k = {k} neighbours")
+        if not np.isfinite(points).all():
+            raise TaxposeError(where, "contains NaN or infinite coordinates")
+        return points
+
+    def subsets(self, centred, role: str):
+        """K = ``self.ensemble`` farthest-point subsets (K, n, 3) float32 of a centred float64 cloud; member j
+        starts where ``--seed`` seed + j starts (member 0 is the single prediction's subset)."""
+        import numpy as np
+        import torch
+
+        from taxpose_cli.sampling import farthest_point_sample
+
+        n, K = self.cfg.sample.points(role), self.ensemble
+        if len(centred) > n:
+            starts = [np.random.default_rng(self.seed + j).integers(0, len(centred)) for j in range(K)]
+            sub = farthest_point_sample([centred] * K, n, np.random.default_rng(self.seed), start=np.array(starts))
+        else:
+            sub = np.repeat(centred[None].astype(np.float32), K, axis=0)
+        return torch.as_tensor(sub, dtype=torch.float32)
+
+    def pose(self, points_a, points_b, goal: int | None, where_a="action", where_b="anchor", members=None):
+        """The cross-pose (4, 4) float64 of clouds (K_a, 3), (K_b, 3) in their own frame (class doc).
+        ``members``, a list, receives the ensemble's per-member poses and RMS spreads."""
+        import numpy as np
+
+        P_a, P_b = self.check(points_a, where_a), self.check(points_b, where_b)
+        c_a = P_a.mean(axis=0)
+        c_b = P_b.mean(axis=0) if self.cfg.model.method == "taxpose" else c_a
+        A, B = P_a - c_a, P_b - c_b
+        T_c = self.run(self.subsets(A, "action"), self.subsets(B, "anchor"), goal, batch=True)  # (K, 4, 4)
+        if len(T_c) > 1:
+            T_c, spread = combine_poses(T_c, A, self.combine)
+        else:
+            T_c, spread = T_c[0], np.zeros(1)
+        if members is not None:
+            members.append(spread)
+        T = T_c.copy()
+        T[:3, 3] = T_c[:3, 3] + c_b - T_c[:3, :3] @ c_a
+        return T
+
+    def run(self, P_a, P_b, goal: int | None, batch: bool = False):
+        """T_AB of float32 tensors (K, N, 3), (K, M, 3) in one forward pass: (4, 4) of the first, or
+        (K, 4, 4) with ``batch``."""
         import torch
 
         from taxpose_cli.model.taxpose import precision_context
 
-        g = None if goal is None else torch.tensor([goal], device=self.device)
+        g = None if goal is None else torch.full((len(P_a),), goal, device=self.device)
         with torch.inference_mode(), precision_context(self.device, self.precision):
             pred = self.net(P_a.to(self.device), P_b.to(self.device), g)
-        return pred.T_ab[0].double().cpu().numpy()
+        T = pred.T_ab.double().cpu().numpy()
+        return T if batch else T[0]
 
     def single(self, action: Path, anchor: Path, goal, moved: Path | None, render: Path | None) -> dict:
         from taxpose_cli.cloud_io import read_cloud, write_cloud
 
         pts_a, pts_b = read_cloud(action), read_cloud(anchor)
         goal_i = self.goal_index(goal)
-        T = self.run(self.prepare(pts_a, action, "action"), self.prepare(pts_b, anchor, "anchor"), goal_i)
+        spread: list = []
+        T = self.pose(pts_a, pts_b, goal_i, action, anchor, spread)
         moved_pts = pts_a @ T[:3, :3].T + T[:3, 3]
         if moved is not None:
             write_cloud(moved, moved_pts)
@@ -158,7 +284,11 @@ class Predictor:
         inputs = {"action": str(action), "anchor": str(anchor), "action_points": len(pts_a),
                   "anchor_points": len(pts_b), "goal": None if goal_i is None else self.goal_names[goal_i]
                   if self.goal_names else goal_i}
-        return self.pose_record(T, inputs)
+        record = self.pose_record(T, inputs)
+        if self.ensemble > 1:
+            record["ensemble"] = {"members": self.ensemble, "combine": self.combine, "seeds": [
+                self.seed + j for j in range(self.ensemble)], "member_rms_m": spread[0].tolist()}
+        return record
 
     def pose_record(self, T, inputs: dict) -> dict:
         from taxpose_cli import __version__
@@ -179,8 +309,7 @@ class Predictor:
         for i, demo in enumerate(ds):
             where = f"{pairs} demo {i:06d}"
             g = self.goal_index(goal if goal is not None else demo.goal, where)
-            T = self.run(self.prepare(demo.action_points, where, "action"),
-                         self.prepare(demo.anchor_points, where, "anchor"), g)
+            T = self.pose(demo.action_points, demo.anchor_points, g, where, where)
             record = {"index": i, "action_id": demo.action_id, "anchor_id": demo.anchor_id,
                       "transform": T.tolist()}
             if demo.transform is not None:
@@ -194,5 +323,7 @@ class Predictor:
         summary = {"pairs": len(results)}
         if rot:
             summary.update(rot_err_deg_mean=float(np.mean(rot)), trans_err_m_mean=float(np.mean(trans)))
+        if self.ensemble > 1:
+            summary.update(ensemble=self.ensemble, combine=self.combine)
         return {"convention": CONVENTION, "model": self.model_info, "inputs": {"pairs": str(pairs)},
                 "summary": summary, "results": results}
