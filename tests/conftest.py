@@ -28,6 +28,21 @@ def make_demo(rng: np.random.Generator, i: int = 0) -> Demo:
     return Demo(action.astype(np.float32), anchor.astype(np.float32), action_id=f"box{i}", anchor_id="post")
 
 
+@pytest.fixture(scope="session")
+def device():
+    """The torch device of the model tests that take it: TAXPOSE_TEST_DEVICE (cpu when unset; cuda under
+    `make bench-gpu`). A device that is asked for and absent fails the test rather than falling back."""
+    import os
+
+    import torch
+
+    name = os.environ.get("TAXPOSE_TEST_DEVICE", "cpu") or "cpu"
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        pytest.fail(f"TAXPOSE_TEST_DEVICE={name} but torch.cuda.is_available() is False")
+    return dev
+
+
 @pytest.fixture
 def tiny_dataset(tmp_path):
     rng = np.random.default_rng(0)

@@ -1,4 +1,6 @@
-"""The network's invariances (App. B), its switches, its losses at the ground truth, and an overfit test."""
+"""The network's invariances (App. B), its switches, its losses at the ground truth, and an overfit test.
+
+Tests taking the ``device`` fixture run on TAXPOSE_TEST_DEVICE (cpu by default; `make bench-gpu` sets cuda)."""
 
 import math
 
@@ -30,16 +32,16 @@ def trans(t):
 @pytest.mark.parametrize("cfg", [ModelConfig(**SMALL), ModelConfig(**SMALL, weights="softmax"),
                                  ModelConfig(**SMALL, cross="mlp"), ModelConfig(**SMALL, correspondence="dot"),
                                  ModelConfig(**SMALL, residuals=False, weights="uniform")])
-def test_translation_equivariance(cfg):
+def test_translation_equivariance(cfg, device):
     """Translating the inputs by t_α, t_β changes the prediction to Trans(t_β) T Trans(−t_α) (App. B).
 
     In float64, so the check is tight even where the untrained model's SVD is ill-conditioned.
     """
     torch.manual_seed(0)
-    model = TAXPose(cfg).double().eval()
-    P_a, P_b = (p.double() for p in clouds())
-    t_a = torch.tensor([[0.5, -1.0, 2.0], [3.0, 0.2, -0.7]], dtype=torch.float64)
-    t_b = torch.tensor([[-2.0, 1.0, 0.3], [0.1, -4.0, 1.0]], dtype=torch.float64)
+    model = TAXPose(cfg).double().eval().to(device)
+    P_a, P_b = (p.double().to(device) for p in clouds())
+    t_a = torch.tensor([[0.5, -1.0, 2.0], [3.0, 0.2, -0.7]], dtype=torch.float64, device=device)
+    t_b = torch.tensor([[-2.0, 1.0, 0.3], [0.1, -4.0, 1.0]], dtype=torch.float64, device=device)
     with torch.no_grad():
         T = model(P_a, P_b).T_ab
         T_moved = model(P_a + t_a[:, None], P_b + t_b[:, None]).T_ab
@@ -48,20 +50,20 @@ def test_translation_equivariance(cfg):
     assert not torch.allclose(T_moved, T, atol=1e-2)  # the translation really changed the answer
 
 
-def test_equivariance_also_in_training_mode():
+def test_equivariance_also_in_training_mode(device):
     torch.manual_seed(1)
-    model = TAXPose(ModelConfig(**SMALL)).train()
-    P_a, P_b = clouds(1)
-    t_a, t_b = torch.tensor([[1.0, 2.0, 3.0]] * 2), torch.tensor([[-1.0, 0.0, 0.5]] * 2)
+    model = TAXPose(ModelConfig(**SMALL)).train().to(device)
+    P_a, P_b = (p.to(device) for p in clouds(1))
+    t_a, t_b = (torch.tensor(t * 2, device=device) for t in ([[1.0, 2.0, 3.0]], [[-1.0, 0.0, 0.5]]))
     T = model(P_a, P_b).T_ab
     T_moved = model(P_a + t_a[:, None], P_b + t_b[:, None]).T_ab
     assert torch.allclose(T_moved, trans(t_b) @ T @ trans(-t_a), atol=2e-4)
 
 
-def test_prediction_does_not_depend_on_point_order():
+def test_prediction_does_not_depend_on_point_order(device):
     torch.manual_seed(0)
-    model = TAXPose(ModelConfig(**SMALL)).eval()
-    P_a, P_b = clouds(2)
+    model = TAXPose(ModelConfig(**SMALL)).eval().to(device)
+    P_a, P_b = (p.to(device) for p in clouds(2))
     perm_a, perm_b = torch.randperm(P_a.shape[1]), torch.randperm(P_b.shape[1])
     with torch.no_grad():
         out = model(P_a, P_b)
@@ -73,15 +75,15 @@ def test_prediction_does_not_depend_on_point_order():
     assert torch.allclose(out.T_ab, out_p.T_ab, atol=5e-5)
 
 
-def test_outputs_shapes_and_normalisation():
-    model = TAXPose(ModelConfig(**SMALL)).eval()
-    P_a, P_b = clouds(3, n=40, m=70)
+def test_outputs_shapes_and_normalisation(device):
+    model = TAXPose(ModelConfig(**SMALL)).eval().to(device)
+    P_a, P_b = (p.to(device) for p in clouds(3, n=40, m=70))
     with torch.no_grad():
         out = model(P_a, P_b, need_weights=True)
     assert out.T_ab.shape == (2, 4, 4) and out.V_a.shape == (2, 40, 3) and out.V_b.shape == (2, 70, 3)
     assert out.attn_ab.shape == (2, 40, 70) and out.attn_ba.shape == (2, 70, 40)
-    assert torch.allclose(out.attn_ab.sum(-1), torch.ones(2, 40), atol=1e-5)
-    assert torch.allclose(out.w_a.sum(-1), torch.ones(2), atol=1e-5)
+    assert torch.allclose(out.attn_ab.sum(-1), torch.ones(2, 40, device=device), atol=1e-5)
+    assert torch.allclose(out.w_a.sum(-1), torch.ones(2, device=device), atol=1e-5)
     assert se3.is_rigid(out.T_ab)
 
 
@@ -89,26 +91,26 @@ def _run(model, P_a, P_b, T_gt, precision: str, need_weights: bool):
     from taxpose_cli.model.taxpose import precision_context
 
     model.zero_grad()
-    with precision_context("cpu", precision):
+    with precision_context(P_a.device, precision):
         out = model(P_a, P_b, need_weights=need_weights)
         loss = taxpose_loss(out, T_gt, P_a, P_b, LossConfig()).total
     loss.backward()
     return out, torch.cat([p.grad.flatten() for p in model.parameters()])
 
 
-def _carried_setup():
+def _carried_setup(device="cpu"):
     torch.manual_seed(3)
     model = TAXPose(ModelConfig(**SMALL)).train()
     P_a, P_b = clouds(5, n=40, m=70)
     P_b = P_b + torch.tensor([2.0, -1.0, 0.5])  # far from the origin: the carried points are centred
     T_gt = se3.make_transform(se3.random_rotation(2, dtype=torch.float32), torch.randn(2, 3))
-    return model, P_a, P_b, T_gt
+    return model.to(device), P_a.to(device), P_b.to(device), T_gt.to(device)
 
 
-def test_carried_correspondences_equal_the_weights_path():
+def test_carried_correspondences_equal_the_weights_path(device):
     """Without need_weights the soft correspondences ride through the fused attention (no (N, M) weights):
     the same V, T_ab and gradients as W_AB · P_B from the explicit weights."""
-    model, P_a, P_b, T_gt = _carried_setup()
+    model, P_a, P_b, T_gt = _carried_setup(device)
     ref, g_ref = _run(model, P_a, P_b, T_gt, "fp32", True)
     got, g_got = _run(model, P_a, P_b, T_gt, "fp32", False)
     assert got.attn_ab is None and ref.attn_ab is not None
@@ -117,10 +119,10 @@ def test_carried_correspondences_equal_the_weights_path():
     assert (g_got - g_ref).norm() / g_ref.norm() < 1e-4
 
 
-def test_carried_correspondences_in_bf16_are_as_close_to_fp32_as_the_weights_path():
+def test_carried_correspondences_in_bf16_are_as_close_to_fp32_as_the_weights_path(device):
     """Under bf16 both paths differ from fp32 (the attention itself runs in bf16); the carried one no more
     than the explicit weights do (its sums come out of the kernel rounded to bf16)."""
-    model, P_a, P_b, T_gt = _carried_setup()
+    model, P_a, P_b, T_gt = _carried_setup(device)
     ref, g_ref = _run(model, P_a, P_b, T_gt, "fp32", True)
     runs = {need: _run(model, P_a, P_b, T_gt, "bf16", need) for need in (True, False)}
     (w, g_w), (c, g_c) = runs[True], runs[False]
@@ -147,13 +149,13 @@ def test_switches_change_the_architecture():
         ModelConfig(cross="gnn")
 
 
-def test_goal_conditioning_changes_the_prediction():
+def test_goal_conditioning_changes_the_prediction(device):
     torch.manual_seed(0)
-    model = TAXPose(ModelConfig(**SMALL, num_goals=3)).eval()
-    P_a, P_b = clouds(5)
+    model = TAXPose(ModelConfig(**SMALL, num_goals=3)).eval().to(device)
+    P_a, P_b = (p.to(device) for p in clouds(5))
     with torch.no_grad():
-        T0 = model(P_a, P_b, torch.tensor([0, 0])).T_ab
-        T2 = model(P_a, P_b, torch.tensor([2, 2])).T_ab
+        T0 = model(P_a, P_b, torch.tensor([0, 0], device=device)).T_ab
+        T2 = model(P_a, P_b, torch.tensor([2, 2], device=device)).T_ab
     assert not torch.allclose(T0, T2, atol=1e-4)
     with pytest.raises(ValueError, match="goal"):
         model(P_a, P_b)
@@ -175,24 +177,24 @@ def test_losses_vanish_at_the_ground_truth():
     assert float(zero.total) == pytest.approx(float(bad.corr))
 
 
-def test_bf16_correspondences_match_fp32():
+def test_bf16_correspondences_match_fp32(device):
     """Under bf16 autocast the correspondences stay close to fp32's and the geometry stays fp32.
 
     (An untrained model's SVD is ill-conditioned, so its poses are compared in the overfit test.)
     """
     torch.manual_seed(0)
-    model = TAXPose(ModelConfig(**SMALL)).eval()
-    P_a, P_b = clouds(7)
+    model = TAXPose(ModelConfig(**SMALL)).eval().to(device)
+    P_a, P_b = (p.to(device) for p in clouds(7))
     with torch.no_grad():
         out32 = model(P_a, P_b)
-        with precision_context("cpu", "bf16"):
+        with precision_context(device, "bf16"):
             out16 = model(P_a, P_b)
     assert out16.T_ab.dtype == torch.float32 and out16.V_a.dtype == torch.float32
     assert (out16.V_a - out32.V_a).norm(dim=-1).max() < 0.01  # clouds of ~0.1–0.3 m
     assert (out16.V_b - out32.V_b).norm(dim=-1).max() < 0.01
 
 
-def test_small_model_overfits_one_pair():
+def test_small_model_overfits_one_pair(device):
     """A small TAX-Pose fits one pair with a non-trivial cross-pose to under 5° and 1 cm."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -204,7 +206,8 @@ def test_small_model_overfits_one_pair():
     T_alpha = se3.make_transform(se3.random_rotation(1, math.radians(120), g), se3.random_translation(1, 0.3, g)).float()
     P_a = se3.transform_points(T_alpha, P_a)
     T_gt = se3.invert(T_alpha)  # demo in task pose: T_AB = T_β T_α⁻¹ with T_β = I
-    model = TAXPose(ModelConfig(**SMALL))
+    P_a, P_b, T_gt = P_a.to(device), P_b.to(device), T_gt.to(device)
+    model = TAXPose(ModelConfig(**SMALL)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=2e-3)
     for step in range(400):
         pred = model(P_a, P_b)
@@ -221,7 +224,7 @@ def test_small_model_overfits_one_pair():
             if rot < 5.0 and tr < 0.01:
                 break
     assert rot < 5.0 and tr < 0.01, f"after {step + 1} steps: {rot:.2f}° {tr * 100:.2f} cm"
-    with torch.no_grad(), precision_context("cpu", "bf16"):
+    with torch.no_grad(), precision_context(device, "bf16"):
         T16 = model.eval()(P_a, P_b).T_ab
     assert se3.rotation_error_deg(T16[:, :3, :3], T_gt[:, :3, :3]).item() < 5.0
     assert se3.translation_error(T16[:, :3, 3], T_gt[:, :3, 3]).item() < 0.01
