@@ -8,7 +8,7 @@ ANCHOR ?= anchor.ply
 POSE ?= pose.json
 SET ?=
 
-.PHONY: help install test demo bench train predict reproduce-ndf reproduce-partnet clean
+.PHONY: help install test demo bench bench-gpu train predict reproduce-ndf reproduce-partnet clean
 
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0) and test tools"
@@ -20,6 +20,9 @@ help:
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
 	@echo "                                     errors (~2 h on 2 cores)"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16), their kernel floor"
+	@echo "make bench-gpu                       on a GPU machine (~10 min on one H100): install what is missing, the model"
+	@echo "                                     tests on cuda, bench's timings, mug place trained 500 steps; one summary line"
+	@echo "                                     (SMALL=1: the CPU form CI runs, under a minute)"
 	@echo "make train DATA=x.h5 OUT=runs/x      train a model (SET='--set train.steps=100')"
 	@echo "make predict ACTION=a.ply ANCHOR=b.ply MODEL=m.pt POSE=pose.json"
 
@@ -43,6 +46,10 @@ demo: install
 bench:
 	$(PYTHON) -m taxpose_cli.bench_plan
 	$(PYTHON) -m taxpose_cli.bench
+
+# the GPU check (scripts/gpu_check.sh, taxpose_cli/gpu_check.py); SMALL=1 runs its CPU-sized form
+bench-gpu:
+	PYTHON=$(PYTHON) bash scripts/gpu_check.sh $(if $(SMALL),--small,)
 
 # Pipeline targets: files are targets, so `make` redoes only what is out of date; a run directory that
 # holds a checkpoint is resumed ($(call resume,DIR)).
