@@ -9,7 +9,7 @@ seed ranges (repeat r uses seeds r·K … r·K + K − 1; K = 1 is the single pr
 the largest pairwise rotation (deg) and translation gap (m, between where they put the action's centroid:
 free of the frame's lever arm) among the repeats, the errors against the ground
 truth (rotation, and the distance between where the prediction and the ground truth put the action's
-centroid), and the median seconds per prediction (sampling included). The last line averages over pairs.
+centroid), and the median seconds per prediction (sampling included; the Ks take turns). The last line averages over pairs.
 """
 
 from __future__ import annotations
@@ -54,13 +54,14 @@ def measure(pairs, task: str, model=None, ks=(1, 4, 8), repeats: int = 10, combi
         start = goal_pts @ move[:3, :3].T + move[:3, 3]
         T_gt = np.linalg.inv(move)
         c = start.mean(axis=0)
-        for k, pr in predictors.items():
-            poses, times = [], []
-            for r in range(repeats):
+        runs = {k: ([], []) for k in ks}  # poses, seconds
+        for r in range(repeats):  # the Ks take turns, so load from other processes hits them alike
+            for k, pr in predictors.items():
                 pr.seed = r * k
                 t0 = time.perf_counter()
-                poses.append(pr.pose(start, demo.anchor_points, None))
-                times.append(time.perf_counter() - t0)
+                runs[k][0].append(pr.pose(start, demo.anchor_points, None))
+                runs[k][1].append(time.perf_counter() - t0)
+        for k, (poses, times) in runs.items():
             rot_gap = max(_angle_deg(a[:3, :3], b[:3, :3]) for a, b in itertools.combinations(poses, 2))
             placed = [T[:3, :3] @ c + T[:3, 3] for T in poses]  # where each puts the action's centroid
             trans_gap = max(float(np.linalg.norm(a - b)) for a, b in itertools.combinations(placed, 2))

@@ -150,3 +150,21 @@ def test_bad_ensemble_options_give_one_line_and_exit_2(mug_pair, args, message):
     r = invoke("predict", d / "x_a.npy", d / "x_b.npy", "--task", "ndf.mug_place", "-o", d / "x.json", *args)
     assert r.exit_code == 2 and message in r.output and len(r.output.strip().splitlines()) == 1, r.output
     assert not (d / "x.json").exists()
+
+
+def test_bench_ensemble_measures_spread_and_errors_per_k(tmp_path, tiny_dataset):
+    """The spread measurement (python -m taxpose_cli.bench_ensemble) on a tiny untrained model: every pair and
+    K has its row, single predictions of different seeds do differ, the JSON is written."""
+    from conftest import untrained_checkpoint
+    from taxpose_cli.bench_ensemble import main, measure
+
+    ckpt = untrained_checkpoint(tmp_path / "m.pt", "test.place")
+    res = measure(tiny_dataset, "test.place", ckpt, ks=(1, 3), repeats=3)
+    assert [(r["pair"], r["k"]) for r in res["rows"]] == [(i, k) for i in range(3) for k in (1, 3)]
+    for r in res["rows"]:
+        assert r["spread_deg"] >= 0 and r["spread_m"] >= 0 and r["s_per_prediction"] > 0
+        assert r["rot_err_deg"][0] <= r["rot_err_deg"][1] <= r["rot_err_deg"][2]
+    assert max(r["spread_deg"] for r in res["rows"] if r["k"] == 1) > 0
+    main([str(tiny_dataset), "--task", "test.place", "--model", str(ckpt), "--ks", "1,2", "--repeats", "2",
+          "--json", str(tmp_path / "s.json")])
+    assert len(json.loads((tmp_path / "s.json").read_text())["rows"]) == 6

@@ -184,19 +184,14 @@ class Predictor:
         return index
 
     def prepare(self, points, where, role: str = "action") -> "torch.Tensor":  # noqa: F821
-        """Check a (K, 3) cloud against the model's k and downsample it to the model's N for ``role``."""
+        """Check a (K, 3) cloud against the model's k and downsample it to the model's N for ``role``, in
+        its own frame: (1, N, 3) float32 for :meth:`run`. (:meth:`pose` centres first: exact equivariance.)"""
         import numpy as np
         import torch
 
-        from taxpose_cli.errors import TaxposeError
         from taxpose_cli.sampling import farthest_point_sample
 
-        points = np.asarray(points, dtype=np.float64)
-        k = self.cfg.model.k if self.cfg.model.method == "taxpose" else 1
-        if len(points) < k:
-            raise TaxposeError(where, f"{len(points)} points, fewer than the model's k = {k} neighbours")
-        if not np.isfinite(points).all():
-            raise TaxposeError(where, "contains NaN or infinite coordinates")
+        points = self.check(points, where)
         n = self.cfg.sample.points(role)
         if len(points) > n:
             points = farthest_point_sample([points], n, np.random.default_rng(self.seed))[0]
@@ -234,9 +229,10 @@ class Predictor:
             sub = np.repeat(centred[None].astype(np.float32), K, axis=0)
         return torch.as_tensor(sub, dtype=torch.float32)
 
-    def pose(self, points_a, points_b, goal: int | None, where_a="action", where_b="anchor", members=None):
-        """The cross-pose (4, 4) float64 of clouds (K_a, 3), (K_b, 3) in their own frame (class doc).
-        ``members``, a list, receives the ensemble's per-member poses and RMS spreads."""
+    def pose(self, points_a, points_b, goal: int | None, where_a="action", where_b="anchor", spread=None):
+        """The cross-pose (4, 4) float64 of clouds (K_a, 3), (K_b, 3) in their own frame (class doc), from
+        ``self.ensemble`` subsets in one batch. ``spread``, a list, receives the members' RMS point distances
+        from the combined pose (:func:`combine_poses`)."""
         import numpy as np
 
         P_a, P_b = self.check(points_a, where_a), self.check(points_b, where_b)
@@ -245,11 +241,11 @@ class Predictor:
         A, B = P_a - c_a, P_b - c_b
         T_c = self.run(self.subsets(A, "action"), self.subsets(B, "anchor"), goal, batch=True)  # (K, 4, 4)
         if len(T_c) > 1:
-            T_c, spread = combine_poses(T_c, A, self.combine)
+            T_c, rms = combine_poses(T_c, A, self.combine)
         else:
-            T_c, spread = T_c[0], np.zeros(1)
-        if members is not None:
-            members.append(spread)
+            T_c, rms = T_c[0], np.zeros(1)
+        if spread is not None:
+            spread.append(rms)
         T = T_c.copy()
         T[:3, 3] = T_c[:3, 3] + c_b - T_c[:3, :3] @ c_a
         return T
