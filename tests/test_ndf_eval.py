@@ -162,3 +162,20 @@ def test_generate_train_eval_end_to_end(models, tmp_path):
                                          str(tmp_path / "run" / "model.pt"), "-o", str(out), *SMALL])
     assert result.exit_code == 0, result.output
     assert json.loads(out.read_text())["models"]["place"]["step"] == 2
+
+
+def test_ensemble_reaches_both_predictors_and_bad_values_are_refused(models, tmp_path):
+    """`eval ndf --ensemble K` predicts with K farthest-point subsets per pose (settings["ensemble"])."""
+    E._init({**_settings(models), "ensemble": 3})
+    try:
+        assert E._state["grasp"].ensemble == E._state["place"].ensemble == 3
+        rng = np.random.default_rng(0)
+        T = E._predict(E._state["place"], rng.normal(size=(300, 3)) * 0.05, rng.normal(size=(400, 3)) * 0.1)
+        assert T.shape == (4, 4) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    finally:
+        E._state.pop("scene").close()
+    out = tmp_path / "r.json"
+    result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--ensemble", "0",
+                                         "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
+                                         str(models["ndf.mug_place"]), "-o", str(out), *SMALL])
+    assert result.exit_code == 2 and "--ensemble" in result.output and not out.exists(), result.output

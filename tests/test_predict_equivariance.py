@@ -58,18 +58,22 @@ def test_predict_obeys_trans_b_T_trans_minus_a_in_the_default_precision(mug_pair
     and the anchor by b gives T' = Trans(b) T Trans(-a) to 1e-4 (before the float64 centring: ~0.6° and 8 mm)."""
     d, a, b = mug_pair
     base = predict_file(d, a, b, "base")
-    T = np.asarray(base["transform"])
+    runs = [([], base)]
+    if base["precision"] != "bf16":  # a CPU without fast bf16: bf16 is checked too, asked for by name
+        runs.append((["--precision", "bf16"], predict_file(d, a, b, "base16", "--precision", "bf16")))
     rng = np.random.default_rng(11)
-    for i in range(3):
-        va, vb = (rng.normal(size=3) for _ in range(2))
-        va *= rng.uniform(0.05, 0.5) / np.linalg.norm(va)
-        vb *= rng.uniform(0.05, 0.5) / np.linalg.norm(vb)
-        moved = predict_file(d, a + va, b + vb, f"moved{i}")
-        assert moved["precision"] == base["precision"]
-        expected = shift(vb) @ T @ shift(-va)
-        T2 = np.asarray(moved["transform"])
-        assert np.abs(T2[:3, :3] - expected[:3, :3]).max() < 1e-4, (i, T2, expected)
-        assert np.abs(T2[:3, 3] - expected[:3, 3]).max() < 1e-4, (i, T2, expected)
+    for extra, ref in runs:
+        T = np.asarray(ref["transform"])
+        for i in range(3):
+            va, vb = (rng.normal(size=3) for _ in range(2))
+            va *= rng.uniform(0.05, 0.5) / np.linalg.norm(va)
+            vb *= rng.uniform(0.05, 0.5) / np.linalg.norm(vb)
+            moved = predict_file(d, a + va, b + vb, f"moved{i}", *extra)
+            assert moved["precision"] == ref["precision"]
+            expected = shift(vb) @ T @ shift(-va)
+            T2 = np.asarray(moved["transform"])
+            assert np.abs(T2[:3, :3] - expected[:3, :3]).max() < 1e-4, (i, T2, expected)
+            assert np.abs(T2[:3, 3] - expected[:3, 3]).max() < 1e-4, (i, T2, expected)
 
 
 def test_an_ensemble_is_equivariant_too(mug_pair):
