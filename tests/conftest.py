@@ -7,6 +7,27 @@ import pytest
 
 from taxpose_cli.dataset import Demo, write_dataset
 
+
+def pytest_addoption(parser):
+    parser.addoption("--kernels", choices=("auto", "portable"), default="auto",
+                     help="portable: run every DGCNN in this process on the portable kernels, as on a GPU "
+                          "(model.kernels = auto then means portable on the CPU too)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "fast_path: tests the CPU fast path itself (skipped under --kernels=portable)")
+
+
+@pytest.fixture(autouse=True)
+def _forced_kernels(request, monkeypatch):
+    if request.config.getoption("--kernels") == "portable":
+        if request.node.get_closest_marker("fast_path"):
+            pytest.skip("tests the CPU fast path, which --kernels=portable turns off")
+        import taxpose_cli.model.dgcnn as dgcnn
+
+        fast_kernels = dgcnn.fast_kernels
+        monkeypatch.setattr(dgcnn, "fast_kernels", lambda kernels, device: fast_kernels(kernels, device) and False)
+
 # A model small enough to train a few steps in seconds on 2 CPU cores.
 TINY = ["model.emb_dims=32", "model.ff_dims=64", "model.k=8", "sample.num_points=96", "train.batch_size=2",
         "train.val_samples=4", "train.log_every=1"]
@@ -26,6 +47,21 @@ def make_demo(rng: np.random.Generator, i: int = 0) -> Demo:
                              box_surface(200, [0.05, 0.05, 0.2], rng) + [0.1, 0.05, 0.12]])
     action = box_surface(200, [0.06, 0.04, 0.1], rng) + [-0.05, -0.03, 0.08]
     return Demo(action.astype(np.float32), anchor.astype(np.float32), action_id=f"box{i}", anchor_id="post")
+
+
+@pytest.fixture(scope="session")
+def device():
+    """The torch device of the model tests that take it: TAXPOSE_TEST_DEVICE (cpu when unset; cuda under
+    `make bench-gpu`). A device that is asked for and absent fails the test rather than falling back."""
+    import os
+
+    import torch
+
+    name = os.environ.get("TAXPOSE_TEST_DEVICE", "cpu") or "cpu"
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        pytest.fail(f"TAXPOSE_TEST_DEVICE={name} but torch.cuda.is_available() is False")
+    return dev
 
 
 @pytest.fixture

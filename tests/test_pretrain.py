@@ -61,13 +61,27 @@ def test_pretraining_lowers_the_loss_and_raises_invariance(tmp_path, post_catego
     assert emb["kind"] == "taxpose-embedding" and emb["category"] == "post"
 
 
-def test_invariance_score_bounds():
-    from taxpose_cli.model.dgcnn import DGCNN
+class _DistanceFeatures(torch.nn.Module):
+    """Per-point features that are exactly SE(3)-invariant: sorted distances to every point of the cloud."""
 
+    def forward(self, x):
+        return torch.cdist(x, x).sort(dim=-1).values
+
+
+class _PositionFeatures(torch.nn.Module):
+    """Features that rotate with the cloud: the (centred) coordinates themselves."""
+
+    def forward(self, x):
+        return x
+
+
+def test_invariance_score_is_one_for_invariant_features_and_low_for_equivariant_ones():
     torch.manual_seed(0)
-    clouds = torch.randn(2, 50, 3)
-    score = invariance_score(DGCNN(16, 8), clouds, torch.Generator().manual_seed(0))
-    assert 0.0 <= score <= 1.0
+    clouds = torch.randn(3, 60, 3)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    assert invariance_score(_DistanceFeatures(), clouds, gen()) == 1.0
+    # coordinates move with the random rotation: the nearest feature is rarely the same point
+    assert invariance_score(_PositionFeatures(), clouds, gen()) < 0.3
 
 
 def sets(*items):
@@ -123,3 +137,30 @@ def test_an_embedding_of_another_architecture_is_refused(tmp_path, tiny_dataset,
     model_ckpt = runner.invoke(app, ["train", str(tiny_dataset), "-o", str(tmp_path / "r2"),
                                      "--pretrained-action", str(tmp_path / "nope.pt"), *sets(*TINY, "train.steps=1")])
     assert model_ckpt.exit_code == 2 and "no such checkpoint" in model_ckpt.output
+
+
+def test_a_dcp_embedding_loads_into_a_dcp_model_only(tmp_path, post_category):
+    """train.dgcnn=dcp pretrains the DCP form; its embedding fits model.dgcnn=dcp and is refused by the
+    chained form; an embedding saved before the setting existed counts as chained."""
+    from taxpose_cli.checkpoint import load_checkpoint, save_checkpoint
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.model.taxpose import ModelConfig, TAXPose
+    from taxpose_cli.pretraining import EMBEDDING_KIND, load_embedding
+
+    cfg = PretrainConfig(**TINY_PRE, steps=1, checkpoint_every=1, dgcnn="dcp", kernels="portable")
+    pretrain(CloudBank(post_category.instances("train"), sample_post, cfg), cfg, tmp_path / "dcp.pt",
+             category="post", precision="fp32")
+    small = dict(emb_dims=32, k=8, ff_dims=64)
+    model = TAXPose(ModelConfig(**small, dgcnn="dcp"))
+    model.action.embed.load_state_dict(load_embedding(tmp_path / "dcp.pt", model.cfg))
+    assert "edge_convs.0.lin.weight" in load_embedding(tmp_path / "dcp.pt", model.cfg)
+    with pytest.raises(TaxposeError, match="dgcnn dcp"):
+        load_embedding(tmp_path / "dcp.pt", ModelConfig(**small))
+    old = load_checkpoint(tmp_path / "dcp.pt", kind=EMBEDDING_KIND)
+    for key in ("dgcnn", "kernels"):
+        del old["pretrain"][key]
+    old["model"] = TAXPose(ModelConfig(**small)).action.embed.state_dict()
+    save_checkpoint(tmp_path / "old.pt", old, kind=EMBEDDING_KIND)
+    assert set(load_embedding(tmp_path / "old.pt", ModelConfig(**small))) == set(old["model"])
+    with pytest.raises(ValueError, match="train.dgcnn"):
+        PretrainConfig(dgcnn="other")
