@@ -184,7 +184,9 @@ def test_place_demos_stand_on_the_new_slab_and_pass_their_check(category):
     assert len(demos) == 3, [why for _, why in made]
     for demo in demos:
         obj, slab = demo.action_points, demo.anchor_points
-        assert -0.002 < obj[:, 2].min() - 1.06475 < 0.008  # resting on the plate's (physics) top, seen from above
+        # resting on the plate's (physics) top, seen from above: the cameras look down 25°, so a rounded bowl's
+        # underside (ndf-families-v2) hides its lowest centimetre or so behind its belly
+        assert -0.002 < obj[:, 2].min() - 1.06475 < 0.008 + 0.15 * np.ptp(obj[:, 2])
         assert abs(obj[:, 0].mean() - 0.3875) < 0.05 and -0.46 < obj[:, 1].mean() < -0.35
         assert np.ptp(slab[:, 0]) < 0.215  # the anchor cloud is the visual slab, not the 0.27 m collision plate
 
