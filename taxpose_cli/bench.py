@@ -102,12 +102,10 @@ def predict(model: TAXPose, precision: str, P_a, P_b) -> torch.Tensor:
 
 
 def rotation_gap_deg(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
-    """Angle (deg) of R1ᵀ R2 via atan2 (accurate for tiny angles, unlike arccos of the trace)."""
-    R = R1.double().transpose(-1, -2) @ R2.double()
-    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    skew = R - R.transpose(-1, -2)
-    sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1).norm(dim=-1) / 2
-    return torch.rad2deg(torch.atan2(sin, cos))
+    """Angle (deg) of R1ᵀ R2, in float64 (:func:`taxpose_cli.se3.rotation_error_deg`)."""
+    from taxpose_cli.se3 import rotation_error_deg
+
+    return rotation_error_deg(R1.double(), R2.double())
 
 
 def fit_for_check(model: TAXPose, P_a, P_b, T_gt, steps: int) -> None:

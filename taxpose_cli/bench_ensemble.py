@@ -5,7 +5,7 @@ For each pair of PAIRS.h5 (action at its goal, as ``taxpose data generate`` writ
 by a random yaw about its centroid's vertical axis and a random horizontal shift (``--yaw-deg``, ``--shift``),
 so the ground truth is the inverse move. Then, per K of ``--ks``, ``--repeats`` predictions with disjoint
 seed ranges (repeat r uses seeds r·K … r·K + K − 1; K = 1 is the single prediction of seed r), through
-:class:`taxpose_cli.commands.predict.Predictor` as ``taxpose predict`` runs it. Printed per pair and K:
+:class:`taxpose_cli.inference.Predictor` as ``taxpose predict`` runs it. Printed per pair and K:
 the largest pairwise rotation (deg) and translation gap (m, between where they put the action's centroid:
 free of the frame's lever arm) among the repeats, the errors against the ground
 truth (rotation, and the distance between where the prediction and the ground truth put the action's
@@ -20,6 +20,8 @@ import json
 import time
 
 import numpy as np
+
+from taxpose_cli.geometry import apply_transform
 
 
 def _angle_deg(R1, R2) -> float:
@@ -40,7 +42,7 @@ def _yaw_shift(rng, yaw_deg: float, shift: float, centre) -> np.ndarray:
 def measure(pairs, task: str, model=None, ks=(1, 4, 8), repeats: int = 10, combine: str = "mean",
             precision: str = "auto", yaw_deg: float = 180.0, shift: float = 0.15, seed: int = 0) -> dict:
     from taxpose_cli.checkpoint import shipped_model
-    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.inference import Predictor
     from taxpose_cli.dataset import Dataset
 
     model = model or shipped_model(task)
@@ -51,7 +53,7 @@ def measure(pairs, task: str, model=None, ks=(1, 4, 8), repeats: int = 10, combi
     for i, demo in enumerate(Dataset(pairs)):
         goal_pts = np.asarray(demo.action_points, dtype=np.float64)
         move = _yaw_shift(rng, yaw_deg, shift, goal_pts.mean(axis=0))
-        start = goal_pts @ move[:3, :3].T + move[:3, 3]
+        start = apply_transform(move, goal_pts)
         T_gt = np.linalg.inv(move)
         c = start.mean(axis=0)
         runs = {k: ([], []) for k in ks}  # poses, seconds

@@ -40,7 +40,7 @@ def _as_cloud(where: Path, name: str, cloud: Any) -> np.ndarray:
     return arr
 
 
-def _subsample(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
+def subsample(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
     """At most ``limit`` evenly spaced rows (deterministic). (K, 3) -> (<=limit, 3)."""
     if points.shape[0] <= limit:
         return points
@@ -102,10 +102,10 @@ def render_cross_pose(
     Each cloud is (K, 3); clouds over MAX_POINTS rows are evenly subsampled.
     """
     path = Path(path)
-    anchor = _subsample(_as_cloud(path, "anchor", anchor))
-    start = _subsample(_as_cloud(path, "action start", action_start))
-    pred = _subsample(_as_cloud(path, "predicted action", action_pred))
-    gt = None if action_gt is None else _subsample(_as_cloud(path, "ground-truth action", action_gt))
+    anchor = subsample(_as_cloud(path, "anchor", anchor))
+    start = subsample(_as_cloud(path, "action start", action_start))
+    pred = subsample(_as_cloud(path, "predicted action", action_pred))
+    gt = None if action_gt is None else subsample(_as_cloud(path, "ground-truth action", action_gt))
 
     finish_figure(views_figure(_layers(anchor, start, pred, gt)), path, title)
 

@@ -11,14 +11,8 @@ Conventions (used everywhere in taxpose):
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import torch
-
-
-class RigidTransform(NamedTuple):
-    R: torch.Tensor  # (B, 3, 3)
-    t: torch.Tensor  # (B, 3)
 
 
 def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -28,10 +22,6 @@ def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T
-
-
-def split_transform(T: torch.Tensor) -> RigidTransform:
-    return RigidTransform(T[..., :3, :3], T[..., :3, 3])
 
 
 def transform_points(T: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
@@ -115,11 +105,15 @@ def rotation_error_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor
     """Geodesic distance on SO(3) in degrees, ``arccos((tr(R_predᵀ R_gt) − 1) / 2)`` (App. G.2.2).
 
     The appendix prints an extra factor ½ in front of the arccos; we report the standard geodesic
-    angle (the angle of the relative rotation), which is what "geodesic SO(3) distance" means.
+    angle (the angle of the relative rotation), which is what "geodesic SO(3) distance" means. Computed
+    as atan2 of the relative rotation's sine and cosine, which is accurate for tiny angles (arccos of the
+    trace loses half the digits there) and gives the same angle everywhere else.
     """
-    tr = (R_pred.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1)
-    cos = ((tr - 1) / 2).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.arccos(cos))
+    M = R_pred.transpose(-1, -2) @ R_gt
+    cos = (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = M - M.transpose(-1, -2)
+    sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1).norm(dim=-1) / 2
+    return torch.rad2deg(torch.atan2(sin, cos))
 
 
 def translation_error(t_pred: torch.Tensor, t_gt: torch.Tensor) -> torch.Tensor:

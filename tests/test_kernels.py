@@ -231,7 +231,7 @@ def test_the_guards_catch_the_fast_path(cpu_only_ops_raise, monkeypatch):
 @pytest.mark.parametrize("form", ["chained", "dcp"])
 def test_training_step_and_prediction_use_no_cpu_only_op(tmp_path, cpu_only_ops_raise, form):
     from conftest import make_demo
-    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.inference import Predictor
     from taxpose_cli.config import Config, apply_overrides
     from taxpose_cli.training import train
 
@@ -363,7 +363,7 @@ def test_shipped_place_model_predicts_the_same_on_the_portable_kernels(monkeypat
     """The shipped checkpoint (model.kernels absent: auto) predicts, in fp32, the same pose whichever kernels
     run its DGCNNs (what a GPU user gets from the same file)."""
     from taxpose_cli.checkpoint import shipped_model
-    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.inference import Predictor
 
     monkeypatch.delenv("TAXPOSE_MODELS", raising=False)
     pred = Predictor(shipped_model("ndf.mug_place"), "cpu", "fp32", 0, "ndf.mug_place")

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from taxpose_cli.cli import app
-from taxpose_cli.commands.predict import combine_poses, mean_rotation
+from taxpose_cli.inference import combine_poses, mean_rotation
 from taxpose_cli.sampling import farthest_point_sample
 
 runner = CliRunner()

@@ -13,7 +13,7 @@ import torch
 
 from taxpose_cli import se3
 from taxpose_cli.checkpoint import load_checkpoint, models_dir, shipped_model
-from taxpose_cli.commands.predict import Predictor
+from taxpose_cli.inference import Predictor
 
 TASKS = ("ndf.mug_grasp", "ndf.mug_place")
 

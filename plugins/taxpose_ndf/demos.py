@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from taxpose_cli.geometry import apply_transform
+
 from taxpose_ndf.checks import rot_z, run_grasp, run_place, sample_start, start_object
 from taxpose_ndf.robot import GRASP_OFFSET
 from taxpose_ndf.scene import (CLOUD_POINTS, DEFAULT_PROTOCOL, PEG_DIR, PEG_RADIUS, PEG_TIP, SLAB_CENTRE, SLAB_TOP, pose,
@@ -177,7 +179,7 @@ def make_demo(scene, library, phase: str, seed: int, split: str = "train", gripp
             clouds = scene.capture()
         else:  # the parked views, the gripper's moved with the hand from H0 to T_hand
             M = T_hand @ np.linalg.inv(H0)
-            clouds = {**parked, "gripper": parked["gripper"] @ M[:3, :3].T + M[:3, 3]}
+            clouds = {**parked, "gripper": apply_transform(M, parked["gripper"])}
         if len(clouds["object"]) < CLOUD_POINTS or len(clouds["gripper"]) < 64:
             return None, "too few points"
         p.restoreState(state, physicsClientId=scene.cid)

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from taxpose_cli.geometry import apply_transform
+
 from taxpose_ndf.checks import TILT_BINS, run_grasp, run_place, sample_start, start_object, start_tilt_deg, tilt_bin
 from taxpose_ndf.demos import ANCHOR
 from taxpose_ndf.execute import EXECUTED_KINDS
@@ -49,8 +51,8 @@ _state: dict = {}
 
 def load_predictor(path: Path, task: str, device: str = "auto", precision: str = "auto", seed: int = 0,
                    ensemble: int = 1):
-    """A :class:`taxpose_cli.commands.predict.Predictor` for ``task``; any other task is refused."""
-    from taxpose_cli.commands.predict import Predictor
+    """A :class:`taxpose_cli.inference.Predictor` for ``task``; any other task is refused."""
+    from taxpose_cli.inference import Predictor
     from taxpose_cli.errors import TaxposeError
 
     pred = Predictor(Path(path), device, precision, seed, task, ensemble)
@@ -173,10 +175,10 @@ def run_trial(index: int) -> dict:
         folder = Path(s["render"])
         if T_g is not None:
             render_cross_pose(folder / f"trial_{index:03d}_grasp.png", obj, gripper,
-                              gripper @ T_g[:3, :3].T + T_g[:3, 3], title=f"trial {index}: grasp")
+                              apply_transform(T_g, gripper), title=f"trial {index}: grasp")
         if T_p is not None:
             render_cross_pose(folder / f"trial_{index:03d}_place.png", anchor, obj,
-                              obj @ T_p[:3, :3].T + T_p[:3, 3], title=f"trial {index}: place")
+                              apply_transform(T_p, obj), title=f"trial {index}: place")
     outcome = "success" if grasp["grasp"] and place["place"] else ("no_grasp" if not grasp["grasp"] else kind)
     rec.update(grasp=grasp["grasp"], lift=grasp["lift"], ik_error=grasp["ik_error"], place=place["place"],
                place_strict=place["strict"], penetration=place["penetration"], place_kind=kind, outcome=outcome,

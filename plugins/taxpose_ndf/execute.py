@@ -45,6 +45,8 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
+from taxpose_cli.geometry import apply_transform, rotation_angle
+
 from taxpose_ndf.scene import PEG_DIR, TABLE_TOP
 
 PLAN_KINDS = ("start_in_collision", "goal_in_collision", "no_path")
@@ -109,10 +111,6 @@ def _translation(v) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = v
     return T
-
-
-def _move(T: np.ndarray, P: np.ndarray) -> np.ndarray:
-    return P @ T[:3, :3].T + T[:3, 3]
 
 
 def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: np.ndarray, anchor: str,
@@ -190,7 +188,7 @@ def _solve(robot, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = 
                                                physicsClientId=robot.cid)
             q = np.clip(np.array(sol[:7]), LOWER, UPPER)
             robot.set_joints(q, fingers=None)
-    q, err = robot._ik_from(q, T_hand, 8)
+    q, err = robot.ik_from(q, T_hand, 8)
     return q, float(err)
 
 
@@ -255,7 +253,7 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
     continuous, sampled every ``JOINT_STEP`` rad, each sample's object pose (forward kinematics) checked
     with the plan's collision checker as the planner checks its own. The final approach always follows the
     plan. Kinematic only: the arm is put back where it was."""
-    saved = robot._save()
+    saved = robot.save_state()
     q_now = robot.joints()
     hands = [T @ H_held for T in plan.poses[1:]]
     k = plan.approach_from  # hands[k - 1] is the pre-place pose
@@ -290,7 +288,7 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
                              hands[k:], checks)
             break
     best.checks = checks
-    robot._restore(saved)
+    robot.restore_state(saved)
     _hold_arm(robot)
     return best
 
@@ -315,15 +313,12 @@ def _drive(scene, qs: list[np.ndarray], hands: list[np.ndarray], speed: float, t
         p.setJointMotorControlArray(robot.body, ARM, p.POSITION_CONTROL, targetPositions=list(q),
                                     forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=scene.cid)
         dist = float(np.linalg.norm(H[:3, 3] - prev[:3, 3]))
-        n = max(2, math.ceil(240 * max(dist / speed, _angle(prev[:3, :3], H[:3, :3]) / turn_speed)))
+        n = max(2, math.ceil(240 * max(dist / speed, rotation_angle(prev[:3, :3], H[:3, :3]) / turn_speed)))
         scene.step(n)
         steps, prev = steps + n, H
     return steps
 
 
-def _angle(A: np.ndarray, B: np.ndarray) -> float:
-    """The angle (rad) of the rotation between two rotation matrices (3, 3)."""
-    return float(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1.0, 1.0)))
 
 
 def _robot_object_collisions(scene, enable: bool) -> None:
@@ -382,7 +377,7 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
     p, robot, cid = scene.p, scene.robot, scene.cid
     T_held, H_held = scene.object_pose(), robot.hand_pose()
     held_T_observed = T_held @ np.linalg.inv(T_observed)
-    plan = plan_place(_move(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
+    plan = plan_place(apply_transform(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
                       scene.anchor, seed, s)
 
     def result(kind, place=False, **kw):

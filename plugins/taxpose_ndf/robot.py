@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from taxpose_cli.geometry import rotation_angle
+
 ARM = tuple(range(7))
 HAND, FINGERS = 8, (9, 10)
 GRASP_OFFSET = 0.105  # grasp frame, along the hand's z axis
@@ -58,17 +60,14 @@ class Robot:
         s = self.p.getLinkState(self.body, HAND, computeForwardKinematics=True, physicsClientId=self.cid)
         return pose(matrix_of(s[5]), s[4])
 
-    def finger_width(self) -> float:
-        return float(sum(s[0] for s in self.p.getJointStates(self.body, FINGERS, physicsClientId=self.cid)))
-
     # -- kinematics -------------------------------------------------------------------------------
     def ik(self, T_hand: np.ndarray, iterations: int = 12, restarts: bool = True) -> tuple[np.ndarray, float]:
         """Joint angles putting the hand at ``T_hand``, from the current state and, if that does not converge,
         from a few fixed seeds; error = position metres + 0.1 × rotation radians. The state is left at the
         best solution."""
-        best_q, best = self._ik_from(self.joints(), T_hand, iterations)
+        best_q, best = self.ik_from(self.joints(), T_hand, iterations)
         for seed in (SEEDS if restarts and best > 1e-3 else ()):
-            q, err = self._ik_from(np.array(seed), T_hand, iterations)
+            q, err = self.ik_from(np.array(seed), T_hand, iterations)
             if err < best:
                 best_q, best = q, err
             if best < 1e-4:
@@ -76,7 +75,7 @@ class Robot:
         self.set_joints(best_q, fingers=None)
         return best_q, best
 
-    def _ik_from(self, q0: np.ndarray, T_hand: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+    def ik_from(self, q0: np.ndarray, T_hand: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
         from taxpose_ndf.scene import quat_of
 
         p, target, quat = self.p, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3])
@@ -120,19 +119,19 @@ class Robot:
             T = np.eye(4)
             T[:3, :3] = slerp([s]).as_matrix()[0]
             T[:3, 3] = (1 - s) * start[:3, 3] + s * T_hand[:3, 3]
-            saved = self._save()
+            saved = self.save_state()
             q_k, _ = self.ik(T, 4, restarts=False)
-            self._restore(saved)  # IK moved the joints kinematically: put them back, then drive there
+            self.restore_state(saved)  # IK moved the joints kinematically: put them back, then drive there
             p.setJointMotorControlArray(self.body, ARM, p.POSITION_CONTROL, targetPositions=list(q_k),
                                         forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=self.cid)
             scene.step(per)
         scene.step(max(0, steps - per * waypoints))
         return pose_error(self.hand_pose(), T_hand)
 
-    def _save(self):
+    def save_state(self):
         return [s[:2] for s in self.p.getJointStates(self.body, ARM, physicsClientId=self.cid)]
 
-    def _restore(self, saved) -> None:
+    def restore_state(self, saved) -> None:
         for j, (q, dq) in zip(ARM, saved):
             self.p.resetJointState(self.body, j, q, dq, physicsClientId=self.cid)
 
@@ -163,5 +162,4 @@ class Robot:
 
 def pose_error(A: np.ndarray, B: np.ndarray) -> float:
     """Position error (m) + 0.1 × rotation error (rad) between two poses."""
-    cos = np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1, 1)
-    return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) + 0.1 * np.arccos(cos))
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) + 0.1 * rotation_angle(A[:3, :3], B[:3, :3]))

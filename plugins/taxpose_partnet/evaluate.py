@@ -113,7 +113,7 @@ def route(models: list[_Method]) -> dict:
 def load_method(path: Path, method: str, device: str, precision: str, seed: int) -> _Method:
     """Load a TAX-Pose or Goal Flow checkpoint through the core's Predictor (it dispatches on
     ``model.method``); ``method`` other than "auto" must agree with the checkpoint."""
-    from taxpose_cli.commands.predict import Predictor
+    from taxpose_cli.inference import Predictor
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.model import num_goals
 

@@ -87,7 +87,7 @@ class Scene:
         p.resetJointState(body, joint, lower + OPEN_FRACTION * (upper - lower), physicsClientId=c)
         moving = set(_descendants(p, c, body, joint))
         static = [j for j in range(p.getNumJoints(body, physicsClientId=c)) if j not in moving]
-        lo, _ = self._aabb(body, list(range(p.getNumJoints(body, physicsClientId=c))))
+        lo, _ = self.link_aabb(body, list(range(p.getNumJoints(body, physicsClientId=c))))
         self.anchor = Anchor(body, inst, joint, static, -float(lo[2]))
         self.set_yaw(0.0)
         return self.anchor
@@ -97,7 +97,7 @@ class Scene:
         self.p.resetBasePositionAndOrientation(a.body, [0.0, 0.0, a.base_z], [0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2)],
                                                physicsClientId=self.client)
 
-    def _aabb(self, body: int, links) -> tuple[np.ndarray, np.ndarray]:
+    def link_aabb(self, body: int, links) -> tuple[np.ndarray, np.ndarray]:
         los, his = [], []
         for link in links:
             lo, hi = self.p.getAABB(body, link, physicsClientId=self.client)
@@ -112,7 +112,7 @@ class Scene:
         n = self.p.getNumJoints(a.body, physicsClientId=self.client)
         links = {"all": list(range(n)), "static": a.static_links,
                  "part": [j for j in range(n) if j not in a.static_links]}[which]
-        return self._aabb(a.body, links)
+        return self.link_aabb(a.body, links)
 
     # -- action objects --------------------------------------------------------------------------------------
     def add_action(self, name: str, scale: float, position) -> int:
@@ -198,8 +198,8 @@ def choose_part(scene: Scene, body: int, inst, names: dict[str, int]) -> int:  #
     from taxpose_partnet.mobility import DRAWER_CATEGORIES
 
     cands = [names[j.name] if j.name in names else _by_child(scene, body, j.child) for j in inst.candidates()]
-    boxes = [scene._aabb(body, [j]) for j in cands]
-    lo_all, _ = scene._aabb(body, list(range(scene.p.getNumJoints(body, physicsClientId=scene.client))))
+    boxes = [scene.link_aabb(body, [j]) for j in cands]
+    lo_all, _ = scene.link_aabb(body, list(range(scene.p.getNumJoints(body, physicsClientId=scene.client))))
     if inst.category in DRAWER_CATEGORIES:
         return cands[choose_drawer_index([(lo[2] + hi[2]) / 2 - lo_all[2] for lo, hi in boxes])]
     areas = [round(float((hi[1] - lo[1]) * (hi[2] - lo[2])), 3) for lo, hi in boxes]

@@ -73,7 +73,7 @@ def plan(
     if pose is not None:
         T_goal, source = load_pose(pose), {"pose": str(pose)}
     else:
-        from taxpose_cli.commands.predict import Predictor
+        from taxpose_cli.inference import Predictor
 
         predictor = Predictor(model, device, precision, seed, task)
         T_goal = _orthonormal(np.asarray(predictor.single(action, anchor, goal, None, None)["transform"], dtype=np.float64))
@@ -210,11 +210,13 @@ def render_path(path: Path, anchor, action, T_goal, poses: list, *, title: str |
     """Two-view PNG: anchor red, action at start blue, at goal green, ``between`` poses grey, and
     the centroid's track; with no path (a failed plan), start and goal only."""
     import numpy as np
-    from taxpose_cli.render import COLORS, _subsample, finish_figure, views_figure
 
-    act = _subsample(np.asarray(action, dtype=np.float64), 1024)  # (<=1024, 3)
-    move = lambda T: act @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]  # noqa: E731
-    layers = [(_subsample(np.asarray(anchor, dtype=np.float64)), "anchor", dict(s=4, color=COLORS["anchor"]))]
+    from taxpose_cli.geometry import apply_transform
+    from taxpose_cli.render import COLORS, finish_figure, subsample, views_figure
+
+    act = subsample(np.asarray(action, dtype=np.float64), 1024)  # (<=1024, 3)
+    move = lambda T: apply_transform(np.asarray(T), act)  # noqa: E731
+    layers = [(subsample(np.asarray(anchor, dtype=np.float64)), "anchor", dict(s=4, color=COLORS["anchor"]))]
     picks = np.linspace(0, len(poses) - 1, between + 2).round().astype(int)[1:-1] if len(poses) > 2 else []
     for n, k in enumerate(dict.fromkeys(int(i) for i in picks)):
         layers.append((move(poses[k]), "action (along the path)" if n == 0 else None,

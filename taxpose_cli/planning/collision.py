@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from taxpose_cli.geometry import apply_transform
 from taxpose_cli.native import import_native
 
 if TYPE_CHECKING:
@@ -61,11 +62,6 @@ def _probes(mesh) -> tuple[list[np.ndarray], np.ndarray]:
         probes.append(verts[idx])
         means.append(verts.mean(axis=0))
     return probes, np.asarray(means).reshape(-1, 3)
-
-
-def _apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Row-array points P (N, 3) moved by T (4, 4)."""
-    return P @ T[:3, :3].T + T[:3, 3]
 
 
 def _invert(T: np.ndarray) -> np.ndarray:
@@ -172,9 +168,9 @@ class CollisionChecker:
             result = fcl.CollisionResult()
             if fcl.collide(other, self._action_obj, request, result):
                 depth = max([depth] + [float(c.penetration_depth) for c in result.contacts])
-        moved = _apply(T, self._action_verts)  # (V, 3)
+        moved = apply_transform(T, self._action_verts)  # (V, 3)
         if self.table_z is not None:
             depth = max(depth, float(self.table_z - moved[:, 2].min()))
         depth = max(depth, -float(self.anchor.signed_distance(moved).min()))
-        depth = max(depth, -float(self.action.signed_distance(_apply(_invert(T), self._anchor_verts)).min()))
+        depth = max(depth, -float(self.action.signed_distance(apply_transform(_invert(T), self._anchor_verts)).min()))
         return max(depth, 0.0)

@@ -200,8 +200,3 @@ def reconstruct(points: np.ndarray, voxel: float = 0.005, *, where: str = "cloud
     if mesh.volume < 0:
         mesh.invert()
     return Reconstruction(mesh, _signed_distance_grid(field < 0, voxel), origin, float(voxel), t, h)
-
-
-def cloud_to_mesh(points: np.ndarray, voxel: float = 0.005, *, where: str = "cloud") -> "trimesh.Trimesh":
-    """Just the watertight mesh of :func:`reconstruct`."""
-    return reconstruct(points, voxel, where=where).mesh

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from taxpose_cli.errors import TaxposeError
+from taxpose_cli.geometry import apply_transform
 from taxpose_cli.native import import_native
 from taxpose_cli.planning.collision import CollisionChecker
 
@@ -293,7 +294,7 @@ def plan_path(checker: CollisionChecker, action_points: np.ndarray, scene_points
 
     goal_state = (R_g @ c + goal[:3, 3], Rotation.from_matrix(R_g).as_quat())  # quaternion (x, y, z, w)
     margin = radius if s.margin is None else float(s.margin)
-    every = np.concatenate([scene_points, action_points, action_points @ goal[:3, :3].T + goal[:3, 3]])
+    every = np.concatenate([scene_points, action_points, apply_transform(goal, action_points)])
     lo, hi = every.min(axis=0) - margin, every.max(axis=0) + margin
     if checker.table_z is not None:
         lo[2] = max(lo[2], min(checker.table_z, start[0][2], goal_state[0][2]))
