@@ -26,3 +26,24 @@ def rotation_angle(A: np.ndarray, B: np.ndarray) -> float | np.ndarray:
     sin = np.linalg.norm(np.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1), axis=-1) / 2.0
     angle = np.arctan2(sin, cos)
     return float(angle) if np.ndim(angle) == 0 else angle
+
+
+def pose(R: np.ndarray, t) -> np.ndarray:
+    """The 4×4 transform of rotation R (3, 3) and translation t (3,)."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def quat_of(R: np.ndarray) -> list[float]:
+    """Rotation matrix (3, 3) -> unit quaternion [x, y, z, w] (PyBullet's order)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat().tolist()
+
+
+def matrix_of(quat) -> np.ndarray:
+    """Unit quaternion [x, y, z, w] (PyBullet's order) -> rotation matrix (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(quat).as_matrix()

@@ -87,7 +87,7 @@ class Predictor:
         import hashlib
 
         from taxpose_cli.checkpoint import build_model, load_checkpoint
-        from taxpose_cli.training import resolve_device, resolve_precision
+        from taxpose_cli.runtime import resolve_device, resolve_precision
 
         check_ensemble(ensemble, combine)
         self.ensemble, self.combine = ensemble, combine

@@ -26,6 +26,7 @@ from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_cli.losses import weighted_infonce
 from taxpose_cli.model.dgcnn import DGCNN
 from taxpose_cli.model.taxpose import precision_context
+from taxpose_cli.runtime import MetricsLog, resolve_device, resolve_precision
 from taxpose_cli.sampling import farthest_point_sample
 
 EMBEDDING_KIND = "taxpose-embedding"
@@ -130,7 +131,6 @@ def pretrain(bank: CloudBank, cfg: PretrainConfig, out: Path, *, category: str, 
              device: str = "auto", precision: str = "auto", progress: Callable | None = None) -> dict:
     """Pretrain a DGCNN on ``bank``'s clouds; writes ``out`` and returns the final metrics."""
     from taxpose_cli.checkpoint import load_checkpoint, save_checkpoint
-    from taxpose_cli.training import MetricsLog, resolve_device, resolve_precision
 
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)

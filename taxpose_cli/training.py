@@ -31,37 +31,10 @@ from taxpose_cli.config import Config, from_dict, to_toml
 from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_cli.model import build_network, network_loss, num_goals
 from taxpose_cli.model.taxpose import precision_context
+from taxpose_cli.pretraining import load_embedding
+from taxpose_cli.runtime import MetricsLog, resolve_device, resolve_precision  # noqa: F401  (re-exported)
 from taxpose_cli.samples import PairSampler, Prefetcher, flipped_ground_truth
 from taxpose_cli.stopping import StopState, lr_at, metric_names, parse_until
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise TaxposeError("--device", "cuda was asked for but no CUDA device is available")
-    if name not in ("cpu", "cuda"):
-        raise TaxposeError("--device", f"{name!r}; expected auto, cpu or cuda")
-    return torch.device(name)
-
-
-def cpu_has_bf16() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-def resolve_precision(name: str, device: torch.device) -> str:
-    """"auto" -> bf16 where the hardware has fast bf16 (AMX/AVX512-BF16 CPUs, Ampere+ GPUs), else fp32."""
-    if name == "auto":
-        if device.type == "cuda":
-            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-        return "bf16" if cpu_has_bf16() else "fp32"
-    if name not in ("fp32", "bf16"):
-        raise TaxposeError("--precision", f"{name!r}; expected auto, fp32 or bf16")
-    return name
 
 
 @dataclass
@@ -139,38 +112,6 @@ def fixed_batches(demos, cfg: Config, seed: int, batch: int) -> list:
     sampler = PairSampler(demos, cfg.sample, seed, _min_points(cfg))
     n = cfg.train.val_samples
     return [sampler.batch(min(batch, n - i)) for i in range(0, n, batch)]
-
-
-class MetricsLog:
-    """metrics.jsonl (append; after a resume, lines past the checkpoint's step are dropped) + TensorBoard."""
-
-    def __init__(self, path: Path, resume_step: int | None):
-        self.path = path
-        if resume_step is not None and path.exists():
-            kept = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= resume_step]
-            with atomic_write(path) as tmp:
-                tmp.write_text("".join(ln + "\n" for ln in kept))
-        elif path.exists():
-            path.unlink()
-        self.tb = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(path.parent / "tensorboard"))
-        except Exception:  # tensorboard not installed: JSONL only
-            self.tb = None
-
-    def write(self, record: dict) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.tb is not None:
-            for key, value in record.items():
-                if key != "step" and isinstance(value, (int, float)):
-                    self.tb.add_scalar(key, value, record["step"])
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
 
 
 def train(
@@ -262,7 +203,6 @@ def train(
             raise TaxposeError(last, f"checkpoint was written by {len(sampler_states)} processes, not {dist.world}")
         sampler.load_state_dict(sampler_states[dist.rank])
     elif pretrained:
-        from taxpose_cli.pretraining import load_embedding
 
         if cfg.model.method != "taxpose":
             raise TaxposeError("--pretrained-*", "pretrained embeddings are for TAX-Pose models, not Goal Flow")

@@ -45,7 +45,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from taxpose_cli.geometry import apply_transform, rotation_angle
+from taxpose_cli.geometry import apply_transform, quat_of, rotation_angle
 
 from taxpose_ndf.scene import PEG_DIR, TABLE_TOP
 
@@ -172,7 +172,6 @@ def _solve(robot, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = 
     (7,), then plain ones (PyBullet's null-space solution is only a few mm accurate): (q, error in
     m + 0.1 rad). Kinematic: the arm is left at q."""
     from taxpose_ndf.robot import FINGER_OPEN, HAND, LOWER, UPPER
-    from taxpose_ndf.scene import quat_of
 
     p = robot.p
     q = np.asarray(q0, dtype=float)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from taxpose_cli.geometry import rotation_angle
+from taxpose_cli.geometry import matrix_of, pose, quat_of, rotation_angle
 
 ARM = tuple(range(7))
 HAND, FINGERS = 8, (9, 10)
@@ -55,8 +55,6 @@ class Robot:
                                         forces=[CLOSE_FORCE] * 2, physicsClientId=self.cid)
 
     def hand_pose(self) -> np.ndarray:
-        from taxpose_ndf.scene import matrix_of, pose
-
         s = self.p.getLinkState(self.body, HAND, computeForwardKinematics=True, physicsClientId=self.cid)
         return pose(matrix_of(s[5]), s[4])
 
@@ -76,7 +74,6 @@ class Robot:
         return best_q, best
 
     def ik_from(self, q0: np.ndarray, T_hand: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
-        from taxpose_ndf.scene import quat_of
 
         p, target, quat = self.p, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3])
         self.set_joints(q0, fingers=None)

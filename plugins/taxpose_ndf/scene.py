@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from taxpose_cli.geometry import matrix_of, pose, quat_of  # noqa: F401  (the scene's frames; re-exported)
 from taxpose_cli.native import import_native
+from taxpose_ndf.robot import Robot
 
 TABLE_TOP = 0.9625
 TABLE_X, TABLE_Y = (0.05, 0.95), (-0.675, 0.675)
@@ -58,24 +60,6 @@ SOLVER_ITERATIONS = 200
 CLOUD_POINTS = 1024
 
 
-def quat_of(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat().tolist()  # x, y, z, w as PyBullet has it
-
-
-def matrix_of(quat) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(quat).as_matrix()
-
-
-def pose(R: np.ndarray, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
 class Scene:
     """One PyBullet client holding one NDF scene; :meth:`reset` rebuilds it from nothing."""
 
@@ -110,7 +94,6 @@ class Scene:
     # -- building ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """A fresh simulation: plane, table (+ rack or slab as link 0), the Panda parked; no object."""
-        from taxpose_ndf.robot import Robot
 
         p, c = self.p, self.cid
         p.resetSimulation(physicsClientId=c)

@@ -11,11 +11,10 @@ Importing this package is cheap: every heavy module is imported inside the funct
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
 from taxpose_cli.plugins import Category, Task, TaskPlugin
 from taxpose_partnet.evaluate import evaluate  # these two import only typer at module level
 from taxpose_partnet.generate import generate
+from taxpose_partnet.version import __version__
 
 GOALS = ("in", "on", "left", "right")  # one-hot order of partnet.gc (the reference codes in 0, top 1, left 2, right 3)
 

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from taxpose_partnet.version import __version__
+
 _MAKER = None  # the worker process's DemoMaker
 
 
@@ -98,7 +100,6 @@ def _work(i: int):
 
 def generator_attrs(settings) -> dict:
     """The dataset's ``generator`` attribute: the settings and the plugin's version (a resume must match it)."""
-    from taxpose_partnet import __version__
 
     return {**settings.to_dict(), "plugin": "partnet", "plugin_version": __version__}
 

@@ -44,7 +44,7 @@ def pretrain(
         return
     if category is None or out is None:
         raise TaxposeError(None, "give --category NAME and -o OUT.pt (or --list)")
-    from taxpose_cli.training import resolve_device
+    from taxpose_cli.runtime import resolve_device
 
     resolve_device(device)  # an unusable --device fails now, not after the clouds are sampled
     if category not in categories:
