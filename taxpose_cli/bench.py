@@ -82,16 +82,21 @@ def train_step(model: TAXPose, precision: str, P_a, P_b, T_gt):
     return step
 
 
-def interleaved_times(fns: dict, warmup: int, runs: int) -> dict:
-    """Seconds per call of each function, the functions taking turns (fair under varying load)."""
+def interleaved_times(fns: dict, warmup: int, runs: int, sync=lambda: None) -> dict:
+    """Seconds per call of each function, the functions taking turns (fair under varying load).
+
+    ``sync`` is called before and after each timed call (``torch.cuda.synchronize`` on a GPU, whose kernels
+    run asynchronously)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times = {k: [] for k in fns}
     for _ in range(runs):
         for k, fn in fns.items():
+            sync()
             t0 = time.perf_counter()
             fn()
+            sync()
             times[k].append(time.perf_counter() - t0)
     return times
 

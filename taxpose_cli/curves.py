@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from taxpose_cli.errors import TaxposeError, atomic_write
+from taxpose_cli.runtime import read_metrics
 
 # (key in metrics.jsonl, axis label, scale to the plotted unit); the `fit_*` keys when a run had no --val
 METRICS = (("val_rot_err_deg", "rotation error (°)", 1.0), ("val_trans_err_m", "translation error (cm)", 100.0))
@@ -26,17 +27,9 @@ METRICS = (("val_rot_err_deg", "rotation error (°)", 1.0), ("val_trans_err_m", 
 def read_curves(run: Path, max_step: int | None = None) -> dict[str, dict[int, float]]:
     """{metric: {step: value}} of a run's validation lines (``val_*``, else ``fit_*``)."""
     path = run / "metrics.jsonl" if run.is_dir() else run
-    if not path.exists():
-        raise TaxposeError(path, "no such metrics file (is it a `taxpose train` run directory?)")
     curves: dict[str, dict[int, float]] = {key: {} for key, _, _ in METRICS}
     elapsed: dict[int, float] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            raise TaxposeError(path, f"line {n} is not JSON") from None
+    for record in read_metrics(path):
         step = int(record.get("step", -1))
         if max_step is not None and step > max_step:
             continue

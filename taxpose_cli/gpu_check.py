@@ -68,7 +68,7 @@ def time_model(device, small: bool, repeats: int) -> dict:
     them (bench's pairs and model; fused Adam; the prediction model prepared as ``taxpose predict`` does)."""
     import torch
 
-    from taxpose_cli.bench import make_pairs
+    from taxpose_cli.bench import interleaved_times, make_pairs
     from taxpose_cli.losses import LossConfig, taxpose_loss
     from taxpose_cli.model.taxpose import ModelConfig, TAXPose, precision_context, prepare_for_inference
 
@@ -100,17 +100,7 @@ def time_model(device, small: bool, repeats: int) -> dict:
         preds[p] = predict
 
     def timed(fns: dict, warmup: int, runs: int) -> dict:
-        for _ in range(warmup):
-            for fn in fns.values():
-                fn()
-        times = {k: [] for k in fns}
-        for _ in range(runs):
-            for k, fn in fns.items():
-                _sync(device)
-                t0 = time.perf_counter()
-                fn()
-                _sync(device)
-                times[k].append(time.perf_counter() - t0)
+        times = interleaved_times(fns, warmup, runs, sync=lambda: _sync(device))
         return {k: statistics.median(v) for k, v in times.items()}
 
     train = timed(steps, 2, repeats)

@@ -1,6 +1,7 @@
 """What a training run needs from its surroundings, shared by `taxpose train` and `taxpose pretrain`: the device
-and precision resolved from the user's choice and the hardware, and the metrics log (metrics.jsonl and
-TensorBoard). Both loops import it; neither imports the other for it.
+and precision resolved from the user's choice and the hardware, the metrics log (metrics.jsonl and
+TensorBoard) and its reader. Both loops import it; neither imports the other for it. torch
+is imported only where it is needed, so the metrics reader (curves, time_to_bar) stays light.
 """
 
 from __future__ import annotations
@@ -8,12 +9,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
-
 from taxpose_cli.errors import TaxposeError, atomic_write
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str) -> "torch.device":  # noqa: F821  (torch is imported where it is needed)
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -31,10 +32,12 @@ def cpu_has_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def resolve_precision(name: str, device: torch.device) -> str:
+def resolve_precision(name: str, device: "torch.device") -> str:  # noqa: F821
     """"auto" -> bf16 where the hardware has fast bf16 (AMX/AVX512-BF16 CPUs, Ampere+ GPUs), else fp32."""
     if name == "auto":
         if device.type == "cuda":
+            import torch
+
             return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
         return "bf16" if cpu_has_bf16() else "fp32"
     if name not in ("fp32", "bf16"):
@@ -72,3 +75,19 @@ class MetricsLog:
     def close(self) -> None:
         if self.tb is not None:
             self.tb.close()
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The records of a metrics.jsonl (what :class:`MetricsLog` writes), in file order; a missing file or a line
+    that is not JSON is a TaxposeError naming it."""
+    if not path.is_file():
+        raise TaxposeError(path, "no such metrics file (is it a `taxpose train` run directory?)")
+    records = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise TaxposeError(path, f"line {n} is not JSON") from None
+    return records

@@ -33,23 +33,16 @@ import time
 from pathlib import Path
 
 from taxpose_cli.errors import TaxposeError, atomic_write
+from taxpose_cli.runtime import read_metrics
 from taxpose_cli.stopping import METRIC_SUFFIXES, metric_names, parse_until
 
 
 def validations(run: Path) -> tuple[str, list[dict]]:
     """("val" or "fit", the validation records of a run in step order, the last one kept per step)."""
     path = run / "metrics.jsonl"
-    if not path.is_file():
-        raise TaxposeError(path, "no such metrics file (is it a `taxpose train` run directory?)")
     by_step: dict[int, dict] = {}
     prefix = None
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            raise TaxposeError(path, f"line {n} is not JSON") from None
+    for record in read_metrics(path):
         for p in ("val", "fit"):
             if f"{p}_{METRIC_SUFFIXES[0]}" in record:
                 if prefix is not None and p != prefix:
