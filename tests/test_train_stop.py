@@ -218,7 +218,7 @@ def test_resume_with_other_stopping_criteria_is_refused(tmp_path, tiny_dataset):
     assert result.exit_code == 2 and "cannot resume with other --select/--until" in result.output
 
 
-def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_dataset, monkeypatch):
+def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_dataset):
     """A budget stop writes a checkpoint and no model.pt; --resume finishes the run with the weights, metrics
     and elapsed clock of an uninterrupted one."""
     from taxpose_cli import training
@@ -234,10 +234,10 @@ def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_da
         clock["t"] += 10.0
         return clock["t"]
 
-    monkeypatch.setattr(training.time, "perf_counter", tick)
     run = tmp_path / "b"
-    result = invoke("train", tiny_dataset, "-o", run, *common, "--max-minutes", "1")
-    monkeypatch.undo()
+    with pytest.MonkeyPatch.context() as clock_patch:  # its own patch: undoing it leaves conftest's patches alone
+        clock_patch.setattr(training.time, "perf_counter", tick)
+        result = invoke("train", tiny_dataset, "-o", run, *common, "--max-minutes", "1")
     assert result.exit_code == 0, result.output
     assert "budget" in " ".join(result.output.split()) and "--resume continues" in " ".join(result.output.split())
     assert not (run / "model.pt").exists()
