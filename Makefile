@@ -15,7 +15,7 @@ help:
 	@echo "                                     (as root; otherwise it says what to run) and test tools"
 	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
 	@echo "                                     trials with the shipped models, a table and pictures"
-	@echo "make test                            install, then run the test suite (~9 min on 2 cores)"
+	@echo "make test                            install, then run the test suite (~4 min on 2 cores)"
 	@echo "make check-fresh                     a clone, a fresh venv: make demo, predict on PLY/PCD/XYZ, a"
 	@echo "                                     2-step train, then the wheel in a second venv (~6 min)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
