@@ -17,7 +17,7 @@ help:
 	@echo "                                     trials with the shipped models, a table and pictures"
 	@echo "make test                            install, then run the test suite (~4 min on 2 cores)"
 	@echo "make check-fresh                     a clone, a fresh venv: make demo, predict on PLY/PCD/XYZ, a"
-	@echo "                                     2-step train, then the wheel in a second venv (~6 min)"
+	@echo "                                     2-step train, then the wheel in a second venv (~4 min)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
 	@echo "                                     (mug ~70 min each, bowl/bottle 30-70), 100-trial evals (~5 h on 2 cores)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
