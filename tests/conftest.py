@@ -89,3 +89,10 @@ def untrained_checkpoint(path, task: str, goal_names=(), overrides=None):
     torch.manual_seed(0)
     return save_checkpoint(path, {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(),
                                   "model": TAXPose(cfg.model).state_dict(), "step": 0})
+
+
+@pytest.fixture(scope="module")
+def ndf_mug_models(tmp_path_factory):
+    """Untrained tiny grasp and place checkpoints of the NDF mug tasks: {task: path}, for the evaluator's tests."""
+    folder = tmp_path_factory.mktemp("models")
+    return {task: untrained_checkpoint(folder / f"{task}.pt", task) for task in ("ndf.mug_grasp", "ndf.mug_place")}

@@ -17,7 +17,6 @@ import taxpose_ndf
 import taxpose_ndf.evaluate as E
 from taxpose_ndf.execute import EXECUTED_KINDS, PLAN_KINDS
 
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 SMALL = ["--width", "320", "--height", "240"]
 TELEPORT_KEYS = ("grasp", "lift", "place", "place_strict", "penetration", "place_kind", "outcome", "T_place")
 
@@ -111,12 +110,8 @@ def test_a_goal_inside_the_table_is_refused_and_the_teleport_is_unchanged(monkey
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    from conftest import untrained_checkpoint
-
-    folder = tmp_path_factory.mktemp("models")
-    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
-            for task in ("ndf.mug_grasp", "ndf.mug_place")}
+def models(ndf_mug_models):
+    return ndf_mug_models
 
 
 def _invoke(models, out, *extra):

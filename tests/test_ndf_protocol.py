@@ -12,13 +12,11 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import ks_2samp
 from typer.testing import CliRunner
 
-from conftest import untrained_checkpoint
 from taxpose_ndf.checks import run_grasp, sample_start, start_object
 from taxpose_ndf.demos import grasp_target
 from taxpose_ndf.objects import UPRIGHT_R, ObjectLibrary
 from taxpose_ndf.scene import TABLE_TOP, Scene
 
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 SMALL = ["--width", "320", "--height", "240"]
 
 
@@ -193,10 +191,8 @@ def test_place_demos_stand_on_the_new_slab_and_pass_their_check(category):
 
 # -- results.json ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
-            for task in ("ndf.mug_grasp", "ndf.mug_place")}
+def models(ndf_mug_models):
+    return ndf_mug_models
 
 
 def _eval(models, out, *extra):
