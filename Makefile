@@ -119,7 +119,7 @@ pre_grasp = --pretrained-action data/emb/gripper.pt --pretrained-anchor data/emb
 # the mug's evaluated models are the shipped float16 copies; bowl and bottle are evaluated from their runs
 ndf_model = $(if $(filter mug,$(1)),data/models/ndf_mug_$(2).pt,runs/$(1)_$(2)/model.pt)
 data/models/ndf_%.pt: runs/%/model.pt
-	taxpose export $< -o $@
+	taxpose export $< -o $@ --weights int8
 define ndf_rules
 runs/$(1)_place/model.pt: data/emb/$(1).pt data/emb/$(ANCHOR_$(1)).pt
 runs/$(1)_grasp/model.pt: data/emb/gripper.pt data/emb/$(1).pt

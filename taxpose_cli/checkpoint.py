@@ -8,7 +8,9 @@ A checkpoint is a plain dict of tensors and primitive values::
     task              str, the task it was trained for ("" if none)
     goal_names        list[str], for goal-conditioned models
     config            the resolved Config as nested dicts
-    model             the network's state_dict (float32, or float16 in shipped files)
+    model             the network's state_dict (float32; float16 or int8 in shipped files)
+    quant             shipped int8 files only: {name: float32 scale per output row} of each int8 weight in
+                      ``model``; the weight is ``q * scale[:, None, ...]`` (symmetric, per output channel)
     step              int, optimiser steps done
     optimizer         Adam state (training checkpoints only)
     sampler_states    per-process RNG states of the sample stream (training checkpoints only)
@@ -103,18 +105,73 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None, kind: str 
     return data
 
 
-def export_model(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True) -> dict[str, Any]:
-    """Write a model checkpoint for shipping: no training state, float16 weights if ``half``.
+WEIGHT_FORMATS = ("float32", "float16", "int8")
+# int8 applies to the weight matrices of the cross-object Transformer's linear layers (state-dict names with
+# ".cross.": its projections and feed-forward layers, 89 % of a TAX-Pose model's weights); the rest (the DGCNN,
+# the heads, biases and norms) is stored as float16. Quantizing the DGCNN's convolutions too saves 1.6 MiB more
+# but moved the shipped mug place model's predictions by up to 1.9 cm (the Transformer's alone: 1.3 mm)
+INT8_PART = ".cross."
+
+
+def int8_weight(name: str, value: torch.Tensor) -> bool:
+    """Whether ``export --weights int8`` stores this state-dict entry as int8."""
+    return INT8_PART in name and value.is_floating_point() and value.dim() >= 2
+
+
+def quantize_int8(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric per-output-channel int8 of a weight (rows = dim 0): (q int8, scale float32 per row)."""
+    w = w.float()
+    scale = w.reshape(len(w), -1).abs().amax(1).clamp_min(1e-12) / 127.0
+    q = torch.round(w / scale.view(-1, *([1] * (w.dim() - 1)))).clamp(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def dequantize(q: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """The float32 weight of :func:`quantize_int8`'s pair."""
+    return q.float() * scale.float().view(-1, *([1] * (q.dim() - 1)))
+
+
+def export_model(src: str | os.PathLike, dst: str | os.PathLike, weights: str = "float16") -> dict[str, Any]:
+    """Write a model checkpoint for shipping: no training state, weights as ``float32``, ``float16`` or
+    ``int8`` (the Transformer's weight matrices, :func:`int8_weight`, in symmetric per-output-channel int8,
+    the rest float16: 0.28 of float32's size for the NDF models).
 
     Loading casts the weights back to float32 (``build_model``), so a shipped file predicts as its
-    source up to float16 rounding of the weights. Returns the written payload.
+    source up to the rounding of its weights. Returns the written payload.
     """
+    if weights not in WEIGHT_FORMATS:
+        raise TaxposeError(dst, f"unknown weight format {weights!r} (one of {', '.join(WEIGHT_FORMATS)})")
     data = load_checkpoint(src)
-    payload = {k: v for k, v in data.items() if k not in TRAINING_STATE + ("format", "taxpose_version", "kind")}
-    if half:
-        payload["model"] = {k: v.half() if v.is_floating_point() else v for k, v in data["model"].items()}
+    payload = {k: v for k, v in data.items()
+               if k not in TRAINING_STATE + ("format", "taxpose_version", "kind", "quant")}
+    state = model_state(data, src)
+    if weights == "float16":
+        payload["model"] = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    elif weights == "int8":
+        payload["model"], payload["quant"] = {}, {}
+        for k, v in state.items():
+            if int8_weight(k, v):
+                payload["model"][k], payload["quant"][k] = quantize_int8(v)
+            else:
+                payload["model"][k] = v.half() if v.is_floating_point() else v
+    else:
+        payload["model"] = state
     save_checkpoint(dst, payload)
     return payload
+
+
+def model_state(data: dict[str, Any], path: str | os.PathLike = "checkpoint") -> dict[str, torch.Tensor]:
+    """A loaded checkpoint's weights in float32 (int8 ones dequantized with their ``quant`` scales)."""
+    quant = data.get("quant") or {}
+    state = {}
+    for k, v in data["model"].items():
+        if k in quant:
+            if v.dtype != torch.int8:
+                raise TaxposeError(path, f"weight {k} has a quantization scale but is {v.dtype}, not int8")
+            state[k] = dequantize(v, quant[k])
+        else:
+            state[k] = v.float() if v.is_floating_point() else v
+    return state
 
 
 def build_model(data: dict[str, Any], path: str | os.PathLike = "checkpoint"):
@@ -124,7 +181,7 @@ def build_model(data: dict[str, Any], path: str | os.PathLike = "checkpoint"):
 
     cfg = from_dict(data["config"], str(path))
     model = build_network(cfg)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
+    state = model_state(data, path)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

@@ -282,7 +282,7 @@ def test_goal_flow_method_trains_and_predicts(tmp_path, tiny_dataset):
 
 def test_export_ships_a_half_precision_model_that_predict_finds_by_task(tmp_path, trained, pair_files, monkeypatch):
     """`taxpose export` drops the training state and rounds the weights to float16; `predict --task` finds
-    the file under $TAXPOSE_MODELS; a --full export predicts exactly the source model's pose."""
+    the file under $TAXPOSE_MODELS; a float32 export predicts exactly the source model's pose."""
     _, out = trained
     a, b = pair_files
     models = tmp_path / "models"
@@ -299,7 +299,7 @@ def test_export_ships_a_half_precision_model_that_predict_finds_by_task(tmp_path
     by_task = invoke("predict", a, b, "--task", "test.place")
     assert by_task.exit_code == 0, by_task.output
     assert json.loads(by_task.stdout)["model"]["path"] == str(models / "test_place.pt")
-    assert invoke("export", out / "model.pt", "-o", models / "test_place.pt", "--full").exit_code == 0
+    assert invoke("export", out / "model.pt", "-o", models / "test_place.pt", "--weights", "float32").exit_code == 0
     poses = [json.loads(invoke("predict", a, b, *how, "--precision", "fp32").stdout)["transform"]
              for how in (["-m", out / "model.pt"], ["--task", "test.place"])]
     assert poses[0] == poses[1]
@@ -307,3 +307,38 @@ def test_export_ships_a_half_precision_model_that_predict_finds_by_task(tmp_path
     assert missing.exit_code == 2 and f"{models / 'test_other.pt'}: no such checkpoint" in missing.output
     neither = invoke("predict", a, b)
     assert neither.exit_code == 2 and "--model" in neither.output
+
+
+def test_int8_export_is_a_quarter_the_size_and_predicts_near_the_source(tmp_path, trained, pair_files):
+    """`export --weights int8` stores the Transformer's weight matrices as int8 with a float32 scale per
+    output row (the rest float16): the file is smaller than the float16 export by a byte per such weight
+    (less the scales), every weight is within half a quantum of the source, and `predict` loads it (weights_only) and predicts with it. How near its poses are to
+    the float16 model's, and its task success, are measured on the shipped models (README), not on this tiny
+    model: its poses are far more sensitive to its weights than a trained model's."""
+    from taxpose_cli.checkpoint import int8_weight, load_checkpoint, model_state
+
+    _, out = trained
+    a, b = pair_files
+    f32, f16, i8 = tmp_path / "f32.pt", tmp_path / "f16.pt", tmp_path / "i8.pt"
+    assert invoke("export", out / "model.pt", "-o", f32, "--weights", "float32").exit_code == 0
+    assert invoke("export", out / "model.pt", "-o", f16, "--weights", "float16").exit_code == 0
+    result = invoke("export", out / "model.pt", "-o", i8, "--weights", "int8")
+    assert result.exit_code == 0, result.output
+    data = load_checkpoint(i8)
+    source = torch.load(out / "model.pt", weights_only=True)["model"]
+    big = [k for k, v in source.items() if int8_weight(k, v)]
+    assert big and set(data["quant"]) == set(big)
+    saved = sum(source[k].numel() - 4 * len(source[k]) for k in big)
+    assert f16.stat().st_size - i8.stat().st_size >= 0.8 * saved  # less a zip record per scale tensor
+    state = model_state(data)
+    for k in big:
+        assert data["model"][k].dtype == torch.int8
+        quantum = source[k].reshape(len(source[k]), -1).abs().amax(1) / 127
+        err = (state[k] - source[k]).reshape(len(source[k]), -1).abs().amax(1)
+        assert torch.all(err <= quantum / 2 + 1e-7)
+    pose = invoke("predict", a, b, "-m", i8, "--precision", "fp32")
+    assert pose.exit_code == 0, pose.output
+    T = torch.tensor(json.loads(pose.stdout)["transform"])
+    assert torch.isfinite(T).all() and torch.allclose(T[:3, :3] @ T[:3, :3].T, torch.eye(3), atol=1e-5)
+    bad = invoke("export", out / "model.pt", "-o", tmp_path / "x.pt", "--weights", "int4")
+    assert bad.exit_code == 2 and "int4" in bad.output and not (tmp_path / "x.pt").exists()
