@@ -1,4 +1,4 @@
-"""The shipped NDF mug models (data/models/): small enough, loadable for their tasks, and trained.
+"""The shipped NDF models (data/models/): small enough, loadable for their tasks, and trained.
 
 "Trained" is checked on a fresh place demo of an unseen test mug: with the mug moved by random rigid
 transforms, the shipped place model must put it back near its demo pose, in rotation and in the mean
@@ -24,13 +24,22 @@ def _real_models(monkeypatch):
 
 
 def test_shipped_models_fit_the_size_budget_and_load_for_their_tasks():
-    files = [shipped_model(t) for t in TASKS]
-    assert all(f.parent == models_dir() for f in files)
-    assert sum(f.stat().st_size for f in files) < 50e6
-    for task, f in zip(TASKS, files):
+    """Every shipped file is an int8 export (the Transformer's weight matrices int8 with their scales, the
+    rest float16) of the task its name says, and all of data/models/ stays under 100 MB."""
+    from taxpose_cli.checkpoint import int8_weight
+
+    files = sorted(models_dir().glob("*.pt"))
+    assert {shipped_model(t) for t in TASKS} <= set(files)
+    assert sum(f.stat().st_size for f in models_dir().rglob("*") if f.is_file()) < 100e6
+    for f in files:
+        task = f.stem.replace("_", ".", 1)
         data = load_checkpoint(f, task)
         assert data["task"] == task and "optimizer" not in data
-        assert all(v.dtype == torch.float16 for v in data["model"].values() if v.is_floating_point())
+        quantized = {k for k, v in data["model"].items() if v.dtype == torch.int8}
+        assert quantized and quantized == set(data["quant"])
+        assert all(int8_weight(k, data["model"][k].float()) for k in quantized)
+        assert all(v.dtype == torch.float16 for k, v in data["model"].items()
+                   if v.is_floating_point() and k not in quantized)
 
 
 def test_the_shipped_place_model_puts_a_moved_unseen_mug_back_on_the_peg(tmp_path_factory, monkeypatch):
