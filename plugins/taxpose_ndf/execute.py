@@ -45,7 +45,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from taxpose_cli.geometry import apply_transform, quat_of, rotation_angle
+from taxpose_cli.geometry import apply_transform, rotation_angle
 
 from taxpose_ndf.scene import PEG_DIR, TABLE_TOP
 
@@ -54,7 +54,7 @@ PHYSICS_KINDS = ("unreachable", "dropped", "falls", "misses")
 EXECUTED_KINDS = (*PLAN_KINDS, *PHYSICS_KINDS)
 RETREAT = {"rack": PEG_DIR, "slab": np.array([0.0, 0.0, 1.0])}  # world directions from the goal to pre-place
 PREPLACE = {"rack": (0.12, 0.16, 0.20), "slab": (0.08, 0.12, 0.16)}  # metres tried in order (first free)
-EXTRA_SEEDS = 12  # random (fixed) IK seeds for the goal's configurations, beyond the robot's own
+EXTRA_SEEDS = 12  # random (fixed) IK seeds for the goal's configurations, beyond the robot's own (Robot.configurations)
 JOINT_STEP = 0.02  # rad: the spacing of the collision checks along a joint-space carry
 
 
@@ -167,68 +167,6 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
 
 
 # -- execution ----------------------------------------------------------------------------------------------
-def _solve(robot, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-    """IK for the hand at ``T_hand`` from ``q0`` (7,): a few iterations with the null space drawn to ``rest``
-    (7,), then plain ones (PyBullet's null-space solution is only a few mm accurate): (q, error in
-    m + 0.1 rad). Kinematic: the arm is left at q."""
-    from taxpose_ndf.robot import FINGER_OPEN, HAND, LOWER, UPPER
-
-    p = robot.p
-    q = np.asarray(q0, dtype=float)
-    if rest is not None:
-        # the null space needs lists over all 9 movable joints (arm + fingers), or PyBullet ignores them
-        lower, upper = [*LOWER, 0.0, 0.0], [*UPPER, FINGER_OPEN, FINGER_OPEN]
-        ranges = [u - lo for lo, u in zip(lower, upper)]
-        robot.set_joints(q, fingers=None)
-        for _ in range(4):
-            sol = p.calculateInverseKinematics(robot.body, HAND, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3]),
-                                               lower, upper, ranges, [*map(float, rest), 0.0, 0.0],
-                                               maxNumIterations=100, residualThreshold=1e-6,
-                                               physicsClientId=robot.cid)
-            q = np.clip(np.array(sol[:7]), LOWER, UPPER)
-            robot.set_joints(q, fingers=None)
-    q, err = robot.ik_from(q, T_hand, 8)
-    return q, float(err)
-
-
-def _ends(robot, T_hand: np.ndarray, q_now: np.ndarray) -> tuple[list[np.ndarray], float]:
-    """The distinct configurations (7,) found for the hand at ``T_hand`` from the arm's state, the robot's
-    IK seeds and EXTRA_SEEDS fixed random ones, nearest to ``q_now`` first (max joint difference); and the
-    least IK error found (m + 0.1 rad: over 1 mm, the pose is out of reach)."""
-    from taxpose_ndf.robot import LOWER, SEEDS, UPPER
-
-    extra = np.random.default_rng(0).uniform(LOWER, UPPER, (EXTRA_SEEDS, 7))  # the same every call
-    ends, least = [], np.inf
-    for seed in [q_now, *map(np.array, SEEDS), *extra]:
-        q, err = _solve(robot, T_hand, seed)
-        least = min(least, err)
-        if err < 1e-3 and not any(np.abs(q - e).max() < 1e-2 for e in ends):
-            ends.append(q)
-    return sorted(ends, key=lambda e: float(np.abs(e - q_now).max())), float(least)
-
-
-def _chain(robot, hands: list[np.ndarray], q_start: np.ndarray, end: np.ndarray | None, jump: float):
-    """Solve the hand poses one after the other from ``q_start``: each from the straight joint-space line
-    toward ``end`` (drawn to it) or, where that lands more than ``jump`` rad from the previous solution (or
-    with no ``end``), from the previous solution. (qs, errors); a jump counts as an error of 1."""
-    qs, errors, prev = [], [], q_start
-    for k, H in enumerate(hands):
-        q, err = None, np.inf
-        if end is not None:
-            line = q_start + (k + 1) / len(hands) * (end - q_start)
-            q, err = _solve(robot, H, line, line)
-        if q is None or np.abs(q - prev).max() > jump or err > 1e-3:
-            q2, err2 = _solve(robot, H, prev)
-            if q is None or err2 < err or np.abs(q - prev).max() > jump:
-                q, err = q2, err2
-        if np.abs(q - prev).max() > jump:
-            err = max(err, 1.0)  # the arm would swing through the scene
-        qs.append(q)
-        errors.append(err)
-        prev = q
-    return qs, errors
-
-
 @dataclass
 class ArmMotion:
     ok: bool  # every IK error within ``reach`` (and no jump)
@@ -245,8 +183,8 @@ class ArmMotion:
 def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -> ArmMotion:
     """Joint targets that carry the hand along the plan (hand = moved_T_held · H_held).
 
-    First the planned path itself, pose by pose (:func:`_chain`, toward each of a few configurations of
-    the goal). Where no IK solution is continuous along it (a wrist joint reaches its limit: turning a mug
+    First the planned path itself, pose by pose (``Robot.follow``, toward each of a few configurations of the
+    goal, ``Robot.configurations``). Where no IK solution is continuous along it (a wrist joint reaches its limit: turning a mug
     from upright to hanging takes ~100-180° of wrist roll) the carry to the pre-place pose is made in joint
     space instead: the straight joint-space line to a configuration from which the final approach is
     continuous, sampled every ``JOINT_STEP`` rad, each sample's object pose (forward kinematics) checked
@@ -256,10 +194,10 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
     q_now = robot.joints()
     hands = [T @ H_held for T in plan.poses[1:]]
     k = plan.approach_from  # hands[k - 1] is the pre-place pose
-    ends, goal_error = _ends(robot, hands[-1], q_now)
+    ends, goal_error = robot.configurations(hands[-1], q_now, EXTRA_SEEDS)
     best = ArmMotion(False, "none", np.inf, goal_error)  # no configuration at the goal: out of reach
     for end in ends[:3]:
-        qs, errors = _chain(robot, hands, q_now, end, s.jump)
+        qs, errors = robot.follow(hands, q_now, end, s.jump)
         if max(errors) < best.ik_error:
             best = ArmMotion(max(errors) <= s.reach, "path", max(errors), goal_error, qs[:k], qs[k:], hands[:k],
                              hands[k:])
@@ -267,7 +205,7 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
             break
     checks, H_inv = 0, np.linalg.inv(H_held)
     for end in ends if not best.ok else ():
-        back, errors = _chain(robot, hands[k - 1:-1][::-1], end, None, s.jump)  # goal -> pre-place
+        back, errors = robot.follow(hands[k - 1:-1][::-1], end, None, s.jump)  # goal -> pre-place
         if max(errors) > s.reach:
             continue
         q_pre = back[-1]
@@ -288,17 +226,8 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
             break
     best.checks = checks
     robot.restore_state(saved)
-    _hold_arm(robot)
+    robot.hold_still(gain=0.3)
     return best
-
-
-def _hold_arm(robot) -> None:
-    """Arm position targets = where it is (IK leaves targets of its own)."""
-    from taxpose_ndf.robot import ARM
-
-    p = robot.p
-    p.setJointMotorControlArray(robot.body, ARM, p.POSITION_CONTROL, targetPositions=list(robot.joints()),
-                                forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=robot.cid)
 
 
 def _drive(scene, qs: list[np.ndarray], hands: list[np.ndarray], speed: float, turn_speed: float) -> int:
@@ -333,7 +262,7 @@ def resume_after_grasp(scene) -> None:
     from taxpose_ndf.robot import CLOSE_FORCE, FINGERS
 
     p, robot = scene.p, scene.robot
-    _hold_arm(robot)
+    robot.hold_still(gain=0.3)
     p.setJointMotorControlArray(robot.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-0.1] * 2,
                                 forces=[CLOSE_FORCE] * 2, physicsClientId=scene.cid)
     p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 1, physicsClientId=scene.cid)

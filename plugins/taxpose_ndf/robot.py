@@ -1,4 +1,5 @@
-"""The Franka Panda of pybullet_data, base fixed at (0, 0, 1): hand poses, IK, approach, close, lift.
+"""The Franka Panda of pybullet_data, base fixed at (0, 0, 1): hand poses, IK (one pose, every configuration
+of a pose, a chain of poses followed continuously), approach, close, lift.
 
 Hand poses are 4x4 world transforms of the ``panda_hand`` link frame (column vectors): its z axis is the
 approach direction, its y axis the direction the fingers open along; the grasp frame is 0.105 m beyond the
@@ -74,7 +75,8 @@ class Robot:
         return best_q, best
 
     def ik_from(self, q0: np.ndarray, T_hand: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
-
+        """Up to ``iterations`` rounds of PyBullet's IK (null space drawn to REST) from ``q0``: (q, error in
+        m + 0.1 rad). Kinematic: the arm is left at q."""
         p, target, quat = self.p, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3])
         self.set_joints(q0, fingers=None)
         q, err = q0, np.inf
@@ -89,6 +91,62 @@ class Robot:
             if err < 1e-4:
                 break
         return q, err
+
+    def solve(self, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """IK for the hand at ``T_hand`` from ``q0`` (7,): a few iterations with the null space drawn to ``rest``
+        (7,), then plain ones (PyBullet's null-space solution is only a few mm accurate): (q, error in
+        m + 0.1 rad). Kinematic: the arm is left at q."""
+        p = self.p
+        q = np.asarray(q0, dtype=float)
+        if rest is not None:
+            # the null space needs lists over all 9 movable joints (arm + fingers), or PyBullet ignores them
+            lower, upper = [*LOWER, 0.0, 0.0], [*UPPER, FINGER_OPEN, FINGER_OPEN]
+            ranges = [u - lo for lo, u in zip(lower, upper)]
+            self.set_joints(q, fingers=None)
+            for _ in range(4):
+                sol = p.calculateInverseKinematics(self.body, HAND, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3]),
+                                                   lower, upper, ranges, [*map(float, rest), 0.0, 0.0],
+                                                   maxNumIterations=100, residualThreshold=1e-6,
+                                                   physicsClientId=self.cid)
+                q = np.clip(np.array(sol[:7]), LOWER, UPPER)
+                self.set_joints(q, fingers=None)
+        q, err = self.ik_from(q, T_hand, 8)
+        return q, float(err)
+
+    def configurations(self, T_hand: np.ndarray, q_now: np.ndarray, extra_seeds: int = 12
+                       ) -> tuple[list[np.ndarray], float]:
+        """The distinct configurations (7,) found for the hand at ``T_hand`` from ``q_now``, the robot's
+        IK seeds and ``extra_seeds`` fixed random ones, nearest to ``q_now`` first (max joint difference); and
+        the least IK error found (m + 0.1 rad: over 1 mm, the pose is out of reach). Kinematic."""
+        extra = np.random.default_rng(0).uniform(LOWER, UPPER, (extra_seeds, 7))  # the same every call
+        ends, least = [], np.inf
+        for seed in [q_now, *map(np.array, SEEDS), *extra]:
+            q, err = self.solve(T_hand, seed)
+            least = min(least, err)
+            if err < 1e-3 and not any(np.abs(q - e).max() < 1e-2 for e in ends):
+                ends.append(q)
+        return sorted(ends, key=lambda e: float(np.abs(e - q_now).max())), float(least)
+
+    def follow(self, hands: list[np.ndarray], q_start: np.ndarray, end: np.ndarray | None, jump: float):
+        """Solve the hand poses one after the other from ``q_start``: each from the straight joint-space line
+        toward ``end`` (drawn to it) or, where that lands more than ``jump`` rad from the previous solution (or
+        with no ``end``), from the previous solution. (qs, errors); a jump counts as an error of 1. Kinematic."""
+        qs, errors, prev = [], [], q_start
+        for k, H in enumerate(hands):
+            q, err = None, np.inf
+            if end is not None:
+                line = q_start + (k + 1) / len(hands) * (end - q_start)
+                q, err = self.solve(H, line, line)
+            if q is None or np.abs(q - prev).max() > jump or err > 1e-3:
+                q2, err2 = self.solve(H, prev)
+                if q is None or err2 < err or np.abs(q - prev).max() > jump:
+                    q, err = q2, err2
+            if np.abs(q - prev).max() > jump:
+                err = max(err, 1.0)  # the arm would swing through the scene
+            qs.append(q)
+            errors.append(err)
+            prev = q
+        return qs, errors
 
     def teleport(self, T_hand: np.ndarray, fingers: float = FINGER_OPEN) -> float:
         """Put the arm (no physics) so the hand is at ``T_hand``; returns the IK error."""
@@ -132,11 +190,13 @@ class Robot:
         for j, (q, dq) in zip(ARM, saved):
             self.p.resetJointState(self.body, j, q, dq, physicsClientId=self.cid)
 
-    def hold_still(self) -> None:
-        """Hold the arm where it is (position control)."""
+    def hold_still(self, gain: float | None = None) -> None:
+        """Hold the arm where it is (position control; ``gain``: the motors' position gain, default PyBullet's).
+        Also what to do after IK, which leaves motor targets of its own."""
         p = self.p
+        kw = {} if gain is None else {"positionGains": [gain] * 7}
         p.setJointMotorControlArray(self.body, ARM, p.POSITION_CONTROL, targetPositions=list(self.joints()),
-                                    forces=[240.0] * 7, physicsClientId=self.cid)
+                                    forces=[240.0] * 7, physicsClientId=self.cid, **kw)
 
     def close(self, scene, steps: int = CLOSE_STEPS, speed: float = 0.1) -> None:
         """Close both fingers with velocity control (``speed`` m/s each) and force 50 for ``steps`` steps, the
