@@ -23,10 +23,10 @@ def _forced_kernels(request, monkeypatch):
     if request.config.getoption("--kernels") == "portable":
         if request.node.get_closest_marker("fast_path"):
             pytest.skip("tests the CPU fast path, which --kernels=portable turns off")
-        import taxpose_cli.model.dgcnn as dgcnn
+        import taxpose_cli.model.edgeconv_fast as fast
 
-        fast_kernels = dgcnn.fast_kernels
-        monkeypatch.setattr(dgcnn, "fast_kernels", lambda kernels, device: fast_kernels(kernels, device) and False)
+        fast_kernels = fast.fast_kernels
+        monkeypatch.setattr(fast, "fast_kernels", lambda kernels, device: fast_kernels(kernels, device) and False)
 
 # A model small enough to train a few steps in seconds on 2 CPU cores.
 TINY = ["model.emb_dims=32", "model.ff_dims=64", "model.k=8", "sample.num_points=96", "train.batch_size=2",

@@ -165,7 +165,7 @@ def cpu_only_ops_raise(monkeypatch):
     network's forward and backward passes, numpy round-trips: each raises."""
     import scipy.spatial
 
-    import taxpose_cli.model.dgcnn as dg
+    import taxpose_cli.model.edgeconv_fast as dg
 
     real_mm = torch.sparse.mm
 

@@ -1,7 +1,8 @@
 """Parity of the fast model code with straightforward implementations (fp32, small sizes).
 
-The references here are written the obvious way: the EdgeConv gathers the (B, N, k, 2C) edge
-tensor [x_j − x_i, x_i] and runs Linear + BatchNorm1d over the B·N·k edges + ReLU + max over k;
+The references here are written the obvious way: the EdgeConv is EdgeConv.plain, which gathers the
+(B, N, k, 2C) edge tensor [x_j − x_i, x_i] and runs Linear + BatchNorm1d over the B·N·k edges + ReLU +
+max over k (itself checked point by point against the definition);
 attention weights are softmax(QKᵀ/√d) averaged over heads; pointwise MLPs are Linear + BN + ReLU.
 """
 
@@ -41,20 +42,26 @@ def _close(a, b, rtol=1e-4, atol=1e-5, what=""):
 # EdgeConv
 
 
-def reference_edgeconv(conv: EdgeConv, x: torch.Tensor, idx: torch.Tensor, bn: torch.nn.BatchNorm1d):
-    """Direct EdgeConv: edge tensor [x_j − x_i, x_i] -> Linear -> BatchNorm1d over edges -> ReLU -> max_j."""
-    b, n, c = x.shape
-    k = idx.shape[-1]
-    xj = torch.gather(x.unsqueeze(1).expand(b, n, n, c), 2, idx.unsqueeze(-1).expand(b, n, k, c))
-    xi = x.unsqueeze(2).expand(b, n, k, c)
-    edges = torch.cat([xj - xi, xi], dim=-1)  # (B, N, k, 2C)
-    W = torch.cat([conv.w_nbr.weight, conv.w_ctr.weight], dim=1)  # (C_out, 2C)
-    z = edges @ W.t()
-    z = bn(z.reshape(-1, z.shape[-1])).reshape(b, n, k, -1)
-    return F.relu(z).max(dim=2).values
+def test_plain_edgeconv_is_the_definition():
+    """EdgeConv.plain, the reference of the fused layer, against the definition point by point (eval BN):
+    y_i = max_j relu(BN(W_nbr (x_j − x_i) + W_ctr x_i)) over i's k neighbours."""
+    conv, _ = _edge_pair(4, 5, "mixed")
+    conv.eval()
+    x = torch.randn(1, 10, 4)
+    graph = build_graph(torch.randn(1, 10, 3), 3)
+    bn = conv.bn
+    want = torch.empty(1, 10, 5)
+    for i in range(10):
+        z = torch.stack([conv.w_nbr.weight @ (x[0, j] - x[0, i]) + conv.w_ctr.weight @ x[0, i]
+                         for j in graph.idx[0, i].tolist()])  # (k, 5)
+        z = (z - bn.running_mean) / torch.sqrt(bn.running_var + bn.eps) * bn.weight + bn.bias
+        want[0, i] = z.relu().max(dim=0).values
+    _close(conv.plain(x, graph), want, what="plain EdgeConv")
 
 
 def _edge_pair(c_in, c_out, signs):
+    """An EdgeConv with BN affine parameters and running statistics of the given signs, and a copy of it
+    (the copy computes EdgeConv.plain, with its own, identical BN)."""
     conv = EdgeConv(c_in, c_out)
     with torch.no_grad():
         mag = torch.rand(c_out) * 1.5 + 0.2
@@ -64,53 +71,58 @@ def _edge_pair(c_in, c_out, signs):
         conv.bn.bias.copy_(torch.randn(c_out) * 0.3)
         conv.bn.running_mean.copy_(torch.randn(c_out) * 0.1)
         conv.bn.running_var.copy_(torch.rand(c_out) + 0.5)
-    ref_bn = copy.deepcopy(conv.bn)
-    return conv, ref_bn
+    return conv, copy.deepcopy(conv)
 
 
+@pytest.mark.parametrize("kernels", ["auto", "portable"])
 @pytest.mark.parametrize("signs", ["pos", "neg", "mixed"])
 @pytest.mark.parametrize("c_in", [3, 16])
-def test_edgeconv_train_matches_reference(signs, c_in):
-    conv, ref_bn = _edge_pair(c_in, 24, signs)
-    conv.train(), ref_bn.train()
+def test_edgeconv_train_matches_plain(signs, c_in, kernels):
+    """The fused EdgeConv (forward) against EdgeConv.plain on the same weights, on the fast path's graph and
+    on the portable one: outputs, gradients wrt the input and every parameter, BN running statistics."""
+    conv, ref = _edge_pair(c_in, 24, signs)
+    conv.train(), ref.train()
     x = (_cloud() if c_in == 3 else torch.randn(B, N, c_in)).requires_grad_()
-    graph = build_graph(x.detach()[..., :3].contiguous() if c_in == 3 else torch.randn(B, N, 3), K)
+    pts = x.detach()[..., :3].contiguous() if c_in == 3 else torch.randn(B, N, 3)
+    graph = build_graph(pts, K, kernels=kernels)
+    from taxpose_cli.model import edgeconv_fast
+
+    assert graph.fast == edgeconv_fast.fast_kernels(kernels, "cpu")  # (under --kernels=portable: never)
     out = conv(x, graph)
-    ref = reference_edgeconv(conv, x, graph.idx, ref_bn)
-    _close(out, ref, what="output")
+    exp = ref.plain(x, graph)
+    _close(out, exp, what="output")
     g = torch.randn_like(out)
-    params = [conv.w_nbr.weight, conv.w_ctr.weight, conv.bn.weight, conv.bn.bias]
-    got = torch.autograd.grad(out, [x] + params, g)
-    # the reference shares conv's Linear weights and has its own (identical) BN affine parameters
-    exp = torch.autograd.grad(ref, [x, conv.w_nbr.weight, conv.w_ctr.weight, ref_bn.weight, ref_bn.bias], g)
-    for name, a, b in zip(["x", "w_nbr", "w_ctr", "bn.weight", "bn.bias"], got, exp):
+    names = ["w_nbr.weight", "w_ctr.weight", "bn.weight", "bn.bias"]
+    got = torch.autograd.grad(out, [x] + [conv.get_parameter(n) for n in names], g)
+    want = torch.autograd.grad(exp, [x] + [ref.get_parameter(n) for n in names], g)
+    for name, a, b in zip(["x", *names], got, want):
         _close(a, b, rtol=1e-3, atol=1e-4, what=f"grad {name}")
-    _close(conv.bn.running_mean, ref_bn.running_mean, what="running_mean")
-    _close(conv.bn.running_var, ref_bn.running_var, what="running_var")
-    assert conv.bn.num_batches_tracked.item() == ref_bn.num_batches_tracked.item() == 1
+    _close(conv.bn.running_mean, ref.bn.running_mean, what="running_mean")
+    _close(conv.bn.running_var, ref.bn.running_var, what="running_var")
+    assert conv.bn.num_batches_tracked.item() == ref.bn.num_batches_tracked.item() == 1
 
 
 @pytest.mark.parametrize("signs", ["pos", "neg", "mixed"])
-def test_edgeconv_eval_matches_reference(signs):
-    conv, ref_bn = _edge_pair(16, 24, signs)
-    conv.eval(), ref_bn.eval()
+def test_edgeconv_eval_matches_plain(signs):
+    conv, ref = _edge_pair(16, 24, signs)
+    conv.eval(), ref.eval()
     x = torch.randn(B, N, 16, requires_grad=True)
     graph_pts = torch.randn(B, N, 3)
     graph = build_graph(graph_pts, K)
     out = conv(x, graph)
-    ref = reference_edgeconv(conv, x, graph.idx, ref_bn)
-    _close(out, ref, what="eval output")
+    exp = ref.plain(x, graph)
+    _close(out, exp, what="eval output")
     g = torch.randn_like(out)
-    a, b = (torch.autograd.grad(o, x, g)[0] for o in (out, ref))
+    a, b = (torch.autograd.grad(o, x, g)[0] for o in (out, exp))
     _close(a, b, rtol=1e-3, atol=1e-4, what="eval grad x")
     with torch.inference_mode():
-        _close(conv(x, build_graph(graph_pts, K)), ref.detach(), what="inference output")
+        _close(conv(x, build_graph(graph_pts, K)), exp.detach(), what="inference output")
 
 
 @pytest.mark.parametrize("flushed", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16, torch.float64])
 def test_argmax_neighbour_finds_a_maximum(dtype, flushed, monkeypatch):
-    import taxpose_cli.model.dgcnn as dg
+    import taxpose_cli.model.edgeconv_fast as dg
     monkeypatch.setattr(dg, "_denormals_kept", lambda: not flushed)
     graph = build_graph(torch.randn(B, N, 3), K)
     # few distinct values: ties, zeros of both signs, negatives
@@ -129,8 +141,8 @@ def test_argmax_neighbour_finds_a_maximum(dtype, flushed, monkeypatch):
 def test_flush_denormal_fallback_matches(zeros):
     """With denormals flushed, EdgeConv switches to integer keys and still matches the reference
     (with all-zero feature rows, exact ties at ±0: outputs only, as tied gradients may differ)."""
-    conv, ref_bn = _edge_pair(16, 24, "mixed")
-    conv.train(), ref_bn.train()
+    conv, ref_conv = _edge_pair(16, 24, "mixed")
+    conv.train(), ref_conv.train()
     x = torch.randn(B, N, 16)
     if zeros:
         x[0, :10] = 0.0
@@ -141,7 +153,7 @@ def test_flush_denormal_fallback_matches(zeros):
         out = conv(x, graph)
     finally:
         torch.set_flush_denormal(False)
-    ref = reference_edgeconv(conv, x, graph.idx, ref_bn)
+    ref = ref_conv.plain(x, graph)
     _close(out, ref, what="output with flushed denormals")
     if not zeros:
         g = torch.randn_like(out)
@@ -150,11 +162,11 @@ def test_flush_denormal_fallback_matches(zeros):
 
 
 def test_edgeconv_bf16_close_to_fp32_reference():
-    conv, ref_bn = _edge_pair(16, 32, "mixed")
-    conv.train(), ref_bn.train()
+    conv, ref_conv = _edge_pair(16, 32, "mixed")
+    conv.train(), ref_conv.train()
     x = torch.randn(B, N, 16)
     graph = build_graph(torch.randn(B, N, 3), K)
-    ref = reference_edgeconv(conv, x, graph.idx, ref_bn)
+    ref = ref_conv.plain(x, graph)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = conv(x, graph)
     assert out.dtype == torch.bfloat16
@@ -343,7 +355,7 @@ def test_knn_is_exact(n, how):
 def test_argmax_neighbour_grouping(group, dtype, monkeypatch):
     """The integer-key fallback (used when denormals are flushed) gives the same answer whatever the
     number of neighbours gathered per step."""
-    import taxpose_cli.model.dgcnn as dg
+    import taxpose_cli.model.edgeconv_fast as dg
     monkeypatch.setattr(dg, "_denormals_kept", lambda: False)
     key_bytes = 4 if dtype == torch.bfloat16 else 8
     monkeypatch.setattr(dg, "_GROUP_BYTES", group * B * N * 16 * key_bytes)
@@ -396,7 +408,7 @@ def test_dgcnn_matches_reference(train):
     graph = build_graph(P.detach(), K)
     x, feats = P, []
     for conv in ref.edge_convs:
-        x = reference_edgeconv(conv, x, graph.idx, conv.bn)
+        x = conv.plain(x, graph)
         feats.append(x)
     exp = reference_mlp(ref.project, torch.cat(feats, dim=-1))
     _close(out, exp, what="dgcnn output")
@@ -406,7 +418,7 @@ def test_dgcnn_matches_reference(train):
 
 
 def _random_graph(b, n, k):
-    from taxpose_cli.model.dgcnn import NeighbourGraph, _csr
+    from taxpose_cli.model.edgeconv_fast import NeighbourGraph, _csr
     idx = torch.randint(0, n, (b, n, k))
     idx[..., 0] = torch.arange(n)
     flat = (idx + (torch.arange(b) * n).view(b, 1, 1)).reshape(-1)
