@@ -163,12 +163,14 @@ runs/partnet_%/model.pt: data/partnet/goal_%.h5
 runs/partnet_goal_flow/model.pt: data/partnet/all.h5
 	taxpose train $< -o runs/partnet_goal_flow $(PN_SET) --method goal-flow \
 	--set train.steps=$(GF_STEPS) $(call resume,runs/partnet_goal_flow)
+# --seed 1: the downsampling seed the results in results/ were measured with (eval partnet's default then; now 0)
+PN_EVAL = --data data/partnet/all_test.h5 --seed 1
 results/partnet_gc.json: runs/partnet_gc/model.pt data/partnet/all_test.h5
-	taxpose eval partnet -m $< --data data/partnet/all_test.h5 -o $@
+	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 results/partnet_goal_flow.json: runs/partnet_goal_flow/model.pt data/partnet/all_test.h5
-	taxpose eval partnet -m $< --data data/partnet/all_test.h5 -o $@
+	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 results/partnet_per_goal.json: $(foreach g,$(PN_GOALS),runs/partnet_$(g)/model.pt) data/partnet/all_test.h5
-	taxpose eval partnet $(foreach g,$(PN_GOALS),-m runs/partnet_$(g)/model.pt) --data data/partnet/all_test.h5 -o $@
+	taxpose eval partnet $(foreach g,$(PN_GOALS),-m runs/partnet_$(g)/model.pt) $(PN_EVAL) -o $@
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

@@ -27,6 +27,21 @@ def atomic_path(final: str | os.PathLike) -> Path:
     return final.with_name(f".{final.name}.tmp{os.getpid()}")
 
 
+def check_writable(final: str | os.PathLike) -> Path:
+    """Refuse (TaxposeError) a target that is a directory or whose folder cannot be made or written: what
+    :class:`atomic_write` checks first, for a command to check before hours of work. Makes the folder."""
+    final = Path(final)
+    if final.is_dir():
+        raise TaxposeError(final, "is a directory: name the file to write")
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise TaxposeError(final, f"cannot create its folder: {err.strerror or err}") from None
+    if not os.access(final.parent, os.W_OK):
+        raise TaxposeError(final, "cannot write here: the folder is not writable")
+    return final
+
+
 class atomic_write:
     """Context manager yielding a temporary path that is renamed onto ``final`` on success.
 
@@ -40,14 +55,7 @@ class atomic_write:
         self.tmp = atomic_path(self.final)
 
     def __enter__(self) -> Path:
-        if self.final.is_dir():
-            raise TaxposeError(self.final, "is a directory: name the file to write")
-        try:
-            self.final.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise TaxposeError(self.final, f"cannot create its folder: {err.strerror or err}") from None
-        if not os.access(self.final.parent, os.W_OK):
-            raise TaxposeError(self.final, "cannot write here: the folder is not writable")
+        check_writable(self.final)
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):

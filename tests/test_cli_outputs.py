@@ -40,6 +40,17 @@ def test_output_directory_is_one_line_exit_2(tmp_path, pair, command):
     assert list(out.iterdir()) == []
 
 
+@pytest.mark.parametrize("command", [("eval", "ndf", "--object", "mug", "--grasp-model", "none.pt"),
+                                     ("eval", "partnet", "-m", "none.pt")])
+def test_an_evaluation_refuses_its_output_directory_before_it_starts(tmp_path, command):
+    """A benchmark runs for hours: an -o it could not write at the end is refused at the start (before any
+    model loads: here the models do not even exist)."""
+    out = tmp_path / "somewhere"
+    out.mkdir()
+    code, text = _run(*command, "-o", out)
+    assert code == 2 and text == f"error: {out}: is a directory: name the file to write"
+
+
 def test_unwritable_target_is_one_line_exit_2(pair):
     code, text = _run("predict", *pair, "--task", "ndf.mug_place", "-o", "/proc/taxpose_pose.json")
     assert code == 2 and text.startswith("error: /proc/taxpose_pose.json: cannot write") and "\n" not in text

@@ -104,7 +104,7 @@ def test_generate_writes_resumes_and_keeps_finished_demos(tmp_path, monkeypatch)
 
     out = tmp_path / "mug_place.h5"
     args = ["generate", "--object", "mug", "--phase", "place", "-n", "3", "-o", str(out),
-            "--width", str(W), "--height", str(H), "--seed", "3"]
+            "--image-size", f"{W}x{H}", "--seed", "3"]
     calls = {"n": 0}
     real = gen.make_demo
 
@@ -146,7 +146,7 @@ def test_generate_refuses_bad_input(tmp_path):
         assert result.exit_code == 2, (extra, result.output)
         assert message in result.output
     result = runner.invoke(_app(), ["generate", "--object", "teapot", "--phase", "place", "-o", str(tmp_path / "y.h5")])
-    assert result.exit_code == 2 and "unknown object" in result.output
+    assert result.exit_code == 2 and "'--object'" in result.output and "'teapot' is not one of" in result.output
 
 
 def test_a_symmetric_object_keeps_its_grasp_side_under_the_training_augmentation(monkeypatch):

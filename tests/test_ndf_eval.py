@@ -16,7 +16,7 @@ import taxpose_ndf.evaluate as E
 from conftest import untrained_checkpoint
 
 TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
-SMALL = ["--width", "320", "--height", "240"]
+SMALL = ["--image-size", "320x240"]
 
 
 @pytest.fixture(autouse=True)
@@ -46,13 +46,13 @@ def _settings(models, trials=1, pose="upright"):
 
 
 def test_one_trial_through_the_eval_hook(models, tmp_path):
-    out = tmp_path / "results.json"
+    """... with -o -: the results JSON alone on stdout, the tables on stderr."""
     result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--seed", "3",
                                          "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
-                                         str(models["ndf.mug_place"]), "-o", str(out), "--device", "cpu",
+                                         str(models["ndf.mug_place"]), "-o", "-", "--device", "cpu",
                                          "--precision", "fp32", "--render", str(tmp_path / "png"), *SMALL])
     assert result.exit_code == 0, result.output
-    r = json.loads(out.read_text())
+    r = json.loads(result.stdout)
     for key in ("task", "pose", "trials", "grasp", "place", "overall", "lift", "place_at", "overall_at",
                 "failures", "outcomes", "redrawn", "models", "per_trial", "timing"):
         assert key in r, key
@@ -66,7 +66,7 @@ def test_one_trial_through_the_eval_hook(models, tmp_path):
     assert all(a <= b <= r["place"] for a, b in zip(at, at[1:]))
     assert r["models"]["grasp"]["task"] == "ndf.mug_grasp"
     assert (tmp_path / "png" / "trial_000_place.png").exists()
-    assert "overall" in result.output  # the Rich table
+    assert "overall" in result.stderr and "by start tilt" in result.stderr  # the Rich tables
 
 
 def test_the_same_seed_gives_the_same_trial(models):

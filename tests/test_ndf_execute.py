@@ -17,7 +17,7 @@ import taxpose_ndf
 import taxpose_ndf.evaluate as E
 from taxpose_ndf.execute import EXECUTED_KINDS, PLAN_KINDS
 
-SMALL = ["--width", "320", "--height", "240"]
+SMALL = ["--image-size", "320x240"]
 TELEPORT_KEYS = ("grasp", "lift", "place", "place_strict", "penetration", "place_kind", "outcome", "T_place")
 
 

@@ -296,7 +296,7 @@ def test_generate_and_eval_take_the_val_split(tmp_path):
     from taxpose_cli.cli import app
     from taxpose_cli.dataset import Dataset
 
-    small = ["--width", "320", "--height", "240"]
+    small = ["--image-size", "320x240"]
     data = tmp_path / "mug_place_val.h5"
     result = CliRunner().invoke(app, ["data", "generate", "ndf", "--object", "mug", "--phase", "place", "-n", "1",
                                       "--split", "val", "-o", str(data), *small])

@@ -17,7 +17,7 @@ from taxpose_ndf.demos import grasp_target
 from taxpose_ndf.objects import UPRIGHT_R, ObjectLibrary
 from taxpose_ndf.scene import TABLE_TOP, Scene
 
-SMALL = ["--width", "320", "--height", "240"]
+SMALL = ["--image-size", "320x240"]
 
 
 @pytest.fixture(autouse=True)

@@ -5,29 +5,93 @@ Only typer is imported here; PyBullet, trimesh and torch load when a command run
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from taxpose_cli.options import (Device, Precision, device_option, hidden_alias, image_size_option, parse_image_size,
+                                 precision_option)
+
+
+# The choices, as Enums so that --help lists them and a wrong one is refused before anything loads
+# (tests/test_cli_choices.py checks them against objects.CATEGORIES, scene.PROTOCOLS, demos.GRIPPER_VIEWS, ...).
+class NDFObject(str, Enum):
+    mug = "mug"
+    bowl = "bowl"
+    bottle = "bottle"
+
+
+class Phase(str, Enum):
+    grasp = "grasp"
+    place = "place"
+
+
+class Split(str, Enum):
+    train = "train"
+    val = "val"
+    test = "test"
+
+
+class EvalSplit(str, Enum):  # evaluation never draws from the training instances
+    test = "test"
+    val = "val"
+
+
+class GripperView(str, Enum):
+    parked = "parked"
+    grasp = "grasp"
+
+
+class Pose(str, Enum):
+    upright = "upright"
+    arbitrary = "arbitrary"
+
+
+class Hold(str, Enum):
+    constraint = "constraint"
+    friction = "friction"
+
+
+class Protocol(str, Enum):
+    ndf_original_v1 = "ndf-original-v1"
+    taxpose_v0_easy = "taxpose-v0-easy"
+
+
+def _image_size(image_size: str, width: int | None, height: int | None) -> tuple[int, int]:
+    """--image-size WxH, or the old spellings --width and --height (hidden): one or the other."""
+    w, h = parse_image_size(image_size)
+    if width is None and height is None:
+        return w, h
+    if image_size != "640x480":
+        from taxpose_cli.errors import TaxposeError
+
+        raise TaxposeError("--width" if width is not None else "--height",
+                           "is the old spelling of --image-size: give one of them")
+    return width or w, height or h
+
+
 def generate(
-    object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
-    phase: str = typer.Option(..., "--phase", help="grasp (gripper around the object) or place (on the rack/slab)."),
+    object: NDFObject = typer.Option(..., "--object", help="The object."),
+    phase: Phase = typer.Option(..., "--phase", help="grasp (gripper around the object) or place (on the rack/slab)."),
     n: int = typer.Option(10, "-n", "--num-demos", help="Demos in the whole dataset (all shards)."),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="HDF5 file [data/ndf/<object>_<phase>.h5]."),
-    split: str = typer.Option("train", "--split", help="Object instances: train, val or test (disjoint regions "
-                              "of the object families: `taxpose data objects ndf`)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="HDF5 file [data/ndf/<object>_<phase>.h5, "
+                                       "data/ndf/<object>_<phase>_<split>.h5 for val and test]."),
+    split: Split = typer.Option(Split.train, "--split", help="Object instances (disjoint regions of the object "
+                                "families: `taxpose data objects ndf`)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed; each demo stores its own seed."),
     workers: int = typer.Option(1, "--workers", help="Worker processes (results do not depend on it)."),
     shard: str = typer.Option("0/1", "--shard", help="I/N: make only demos i with i % N == I."),
     objects: Optional[Path] = typer.Option(None, "--objects", help="Folder of <id>/models/model_normalized.obj "
                                            "(e.g. ShapeNet) instead of the procedural objects."),
-    width: int = typer.Option(640, "--width", help="Camera image width."),
-    height: int = typer.Option(480, "--height", help="Camera image height."),
+    image_size: str = image_size_option("640x480"),
+    width: Optional[int] = hidden_alias("--image-size", "--width"),
+    height: Optional[int] = hidden_alias("--image-size", "--height"),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming <out>.partial."),
-    gripper_view: str = typer.Option("parked", "--gripper-view",
-                                     help="Grasp demos: see the gripper parked (as the evaluation does) and move "
-                                          "its cloud to the grasp, or see it at the grasp pose (grasp)."),
+    gripper_view: GripperView = typer.Option(GripperView.parked, "--gripper-view",
+                                             help="Grasp demos: see the gripper parked (as the evaluation does) "
+                                                  "and move its cloud to the grasp, or see it at the grasp pose."),
 ):
     """Make demonstrations of an NDF task in PyBullet, each checked by the evaluation's physics test.
 
@@ -41,6 +105,8 @@ def generate(
 
     from taxpose_ndf.generate import generate_dataset
 
+    object, phase, split, gripper_view = object.value, phase.value, split.value, gripper_view.value
+    width, height = _image_size(image_size, width, height)
     out = out or Path(f"data/ndf/{object}_{phase}{'' if split == 'train' else '_' + split}.h5")
     console = Console(stderr=True)
     with Progress(TextColumn(f"ndf.{object}_{phase}"), BarColumn(), MofNCompleteColumn(),
@@ -59,32 +125,34 @@ def generate(
 
 
 def evaluate(
-    object: str = typer.Option(..., "--object", help="mug, bowl or bottle."),
-    pose: str = typer.Option("upright", "--pose", help="upright (on the table) or arbitrary (held mid-air)."),
+    object: NDFObject = typer.Option(..., "--object", help="The object."),
+    pose: Pose = typer.Option(Pose.upright, "--pose", help="upright (on the table) or arbitrary (held mid-air)."),
     trials: int = typer.Option(100, "--trials", help="Trials (each a random instance of --split)."),
-    split: str = typer.Option("test", "--split", help="The instances the trials draw from: test (the benchmark) "
-                              "or val (for choosing recipes, step counts and checkpoints; never test)."),
+    split: EvalSplit = typer.Option(EvalSplit.test, "--split", help="The instances the trials draw from: test (the "
+                                    "benchmark) or val (for choosing recipes, step counts and checkpoints; never "
+                                    "test)."),
     seed: int = typer.Option(0, "--seed", help="Seed; trial i is the same for the same seed."),
     grasp_model: Optional[Path] = typer.Option(None, "--grasp-model", help="[data/models/ndf_<object>_grasp.pt]"),
     place_model: Optional[Path] = typer.Option(None, "--place-model", help="[data/models/ndf_<object>_place.pt]"),
-    out: Path = typer.Option(Path("results.json"), "-o", "--out", help="Results JSON."),
+    out: str = typer.Option("results.json", "-o", "--out", help="Results JSON, or - for stdout."),
     workers: int = typer.Option(1, "--workers", help="Worker processes (results do not depend on it)."),
     render: Optional[Path] = typer.Option(None, "--render", help="Folder for a PNG of each trial's predictions."),
     objects: Optional[Path] = typer.Option(None, "--objects", help="Folder of <id>/models/model_normalized.obj."),
-    width: int = typer.Option(640, "--width", help="Camera image width."),
-    height: int = typer.Option(480, "--height", help="Camera image height."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+    image_size: str = image_size_option("640x480"),
+    width: Optional[int] = hidden_alias("--image-size", "--width"),
+    height: Optional[int] = hidden_alias("--image-size", "--height"),
+    device: Device = device_option(),
+    precision: Precision = precision_option(),
     executed: bool = typer.Option(True, "--executed/--no-executed",
                                   help="Also carry each grasped object along a planned path to the predicted pose "
                                        "and release it (Overall_mp); costs ~3 s a trial."),
     ensemble: int = typer.Option(1, "--ensemble", help="Each prediction combines K farthest-point subsets "
                                  "(as `taxpose predict --ensemble`)."),
-    hold: str = typer.Option("constraint", "--hold", help="How the hand holds the object while carrying it: "
-                             "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
-    protocol: str = typer.Option("ndf-original-v1", "--protocol",
-                                 help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
-                                      "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
+    hold: Hold = typer.Option(Hold.constraint, "--hold", help="How the hand holds the object while carrying it: "
+                              "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
+    protocol: Protocol = typer.Option(Protocol.ndf_original_v1, "--protocol",
+                                      help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
+                                           "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
 ):
     """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall, overall_mp).
 
@@ -104,22 +172,17 @@ def evaluate(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from taxpose_cli.checkpoint import shipped_model
-    from taxpose_cli.errors import TaxposeError, atomic_write
+    from taxpose_cli.errors import TaxposeError, atomic_write, check_writable
     from taxpose_ndf.evaluate import load_predictor, run_eval
     from taxpose_ndf.objects import ObjectLibrary
 
-    if pose not in ("upright", "arbitrary"):
-        raise TaxposeError("--pose", f"{pose!r}; expected upright or arbitrary")
+    object, pose, split, hold, protocol = object.value, pose.value, split.value, hold.value, protocol.value
+    device, precision = device.value, precision.value
+    width, height = _image_size(image_size, width, height)
     if trials < 1 or workers < 1:
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
-    if hold not in ("constraint", "friction"):
-        raise TaxposeError("--hold", f"{hold!r}; expected constraint or friction")
-    if split not in ("test", "val"):
-        raise TaxposeError("--split", f"{split!r}; expected test or val")
-    from taxpose_ndf.scene import PROTOCOLS
-
-    if protocol not in PROTOCOLS:
-        raise TaxposeError("--protocol", f"{protocol!r}; expected {' or '.join(PROTOCOLS)}")
+    if out != "-":
+        check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
     grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
     place_model = place_model or shipped_model(f"ndf.{object}_place")
@@ -140,9 +203,13 @@ def evaluate(
                   console=console) as bar:
         task = bar.add_task("trials", total=trials)
         results = run_eval(settings, lambda done, total: bar.update(task, completed=done))
+    _table(console, results)  # the summary on stderr: stdout carries only the results (-o -)
+    text = json.dumps(results, indent=1) + "\n"
+    if out == "-":
+        typer.echo(text, nl=False)
+        return
     with atomic_write(out) as tmp:
-        tmp.write_text(json.dumps(results, indent=1) + "\n")
-    _table(Console(), results)
+        tmp.write_text(text)
     console.print(f"wrote {out}")
 
 
@@ -179,7 +246,7 @@ def _table(console, r: dict) -> None:
 
 
 def objects_info(
-    object: Optional[list[str]] = typer.Option(None, "--object", help="mug, bowl or bottle (repeatable) [all]."),
+    object: Optional[list[NDFObject]] = typer.Option(None, "--object", help="The object (repeatable) [all]."),
     as_json: Optional[Path] = typer.Option(None, "--json", help="Also write the reports (a list) as JSON here."),
     chamfer: bool = typer.Option(True, "--chamfer/--no-chamfer", help="The shape (Chamfer) distance: ~1 min for "
                                                                      "the bottles."),
@@ -197,11 +264,7 @@ def objects_info(
     from taxpose_ndf.objects import CATEGORIES, neighbour_report, print_report
 
     reports = []
-    for c in object or CATEGORIES:
-        if c not in CATEGORIES:
-            from taxpose_cli.errors import TaxposeError
-
-            raise TaxposeError("--object", f"unknown object {c!r} (known: {', '.join(CATEGORIES)})")
+    for c in [o.value for o in object] if object else CATEGORIES:
         reports.append(neighbour_report(c, chamfer=chamfer))
         print_report(reports[-1], instances=instances)
     if as_json:

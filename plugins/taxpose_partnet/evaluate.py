@@ -11,12 +11,22 @@ Table 9 is the mean of its cells over goals; the overall average is the mean of 
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from taxpose_cli.options import Device, Precision, device_option, hidden_alias, merge_alias, precision_option
+from taxpose_partnet.generate import Goal
+
 PAPER_ORDER = ("microwave", "dishwasher", "oven", "fridge", "table", "washingmachine", "safe", "drawer")
+
+
+class Method(str, Enum):
+    auto = "auto"
+    taxpose = "taxpose"
+    goal_flow = "goal-flow"
 
 
 def evaluate(
@@ -26,32 +36,37 @@ def evaluate(
     data: Optional[Path] = typer.Option(None, "--data", help="HDF5 test pairs (`taxpose data generate partnet "
                                                             "--split test`); without it they are made here."),
     out: str = typer.Option("results.json", "--out", "-o", help="results.json path, or - for stdout."),
-    method: str = typer.Option("auto", "--method", help="auto (from the checkpoint), taxpose or goal-flow."),
-    goal: str = typer.Option("all", "--goal", help="Without --data: in, on, left, right or all."),
-    n: int = typer.Option(250, "-n", "--num", help="Without --data: test pairs to make (over every unseen "
-                                                   "instance × goal)."),
-    seed: int = typer.Option(1, "--seed", help="Seed of the test pairs made here and of the downsampling."),
+    method: Method = typer.Option(Method.auto, "--method", help="auto (from the checkpoint), taxpose or goal-flow; "
+                                  "other than auto, the checkpoint must be of it."),
+    goal: Goal = typer.Option(Goal.all, "--goal", help="Without --data: the goal of the test pairs made here."),
+    trials: int = typer.Option(250, "--trials", help="Without --data: test pairs to make, one trial each (over "
+                                                     "every unseen instance × goal)."),
+    num: Optional[int] = hidden_alias("--trials", "-n", "--num"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the test pairs made here and of the downsampling."),
     objects: Optional[Path] = typer.Option(None, "--objects", help="Without --data: anchors from a folder in "
                                                                  "PartNet-Mobility's layout."),
     workers: int = typer.Option(1, "--workers", help="Without --data: processes rendering the pairs."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+    device: Device = device_option(),
+    precision: Precision = precision_option(),
 ):
     """Evaluate a model on unseen PartNet-Mobility anchors: E_R (°) and E_t (m) per category and goal.
 
     Examples:
       taxpose eval partnet -m runs/pm_in/model.pt --data data/partnet/test_in.h5 -o results.json
-      taxpose eval partnet -m runs/pm_gc/model.pt --goal all -n 500 -o gc.json
+      taxpose eval partnet -m runs/pm_gc/model.pt --goal all --trials 500 -o gc.json
       taxpose eval partnet -m runs/goal_flow/model.pt --method goal-flow --data test.h5
       taxpose eval partnet -m runs/pm_in/model.pt -m runs/pm_on/model.pt --data test.h5
     """
     import json
     import tempfile
 
-    from taxpose_cli.errors import TaxposeError, atomic_write
-
     from taxpose_cli.checkpoint import load_checkpoint
+    from taxpose_cli.errors import TaxposeError, atomic_write, check_writable
 
+    method, goal, device, precision = method.value, goal.value, device.value, precision.value
+    n = merge_alias(trials, 250, num, "-n/--num", "--trials")
+    if out != "-":
+        check_writable(out)  # now, not after the pairs are rendered and predicted
     for path in model:
         load_checkpoint(path)  # refuse a bad checkpoint before rendering anything
     with tempfile.TemporaryDirectory() as tmp:
@@ -64,6 +79,7 @@ def evaluate(
                                 objects=str(objects.resolve()) if objects else None)
             write(data, settings, list(range(n)), workers)
         results = run([load_method(path, method, device, precision, seed) for path in model], data)
+    results = {"seed": seed, **results}  # the downsampling's (and the pairs made here)
     if not results["results"]:
         raise TaxposeError(data, "no pair of the dataset matches the model's goal")
     print_tables(results)
@@ -117,7 +133,7 @@ def load_method(path: Path, method: str, device: str, precision: str, seed: int)
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.model import num_goals
 
-    if method not in ("auto", "taxpose", "goal-flow"):
+    if method not in tuple(Method):
         raise TaxposeError("--method", f"{method!r}; expected auto, taxpose or goal-flow")
     pr = Predictor(path, device, precision, seed)
     found = pr.cfg.model.method.replace("_", "-")

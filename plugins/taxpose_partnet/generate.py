@@ -2,22 +2,45 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from taxpose_cli.options import hidden_alias, image_size_option, merge_alias, parse_image_size
 from taxpose_partnet.version import __version__
 
 _MAKER = None  # the worker process's DemoMaker
 
 
+class Goal(str, Enum):  # taxpose_partnet.GOALS and all (tests/test_cli_choices.py checks them)
+    in_ = "in"
+    on = "on"
+    left = "left"
+    right = "right"
+    all = "all"
+
+
+class Split(str, Enum):
+    train = "train"
+    test = "test"
+
+
+class ActionCloud(str, Enum):
+    full = "full"
+    rendered = "rendered"
+
+
 def generate(
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset file to write (.h5)."),
-    goal: str = typer.Option("all", "--goal", help="in, on, left, right, or all (a goal-conditioned dataset)."),
-    n: int = typer.Option(100, "-n", "--num", help="Demos in the dataset, dealt evenly over every instance × goal "
-                                                   "of the split (e.g. 5400 = 100 per seen instance for one goal)."),
-    split: str = typer.Option("train", "--split", help="train: the seen instances; test: the unseen ones."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Dataset file to write [data/partnet/<goal>.h5, "
+                                       "data/partnet/<goal>_test.h5 for the test split]."),
+    goal: Goal = typer.Option(Goal.all, "--goal", help="One goal, or all (a goal-conditioned dataset)."),
+    n: int = typer.Option(100, "-n", "--num-demos", help="Demos in the dataset, dealt evenly over every instance × "
+                                                         "goal of the split (e.g. 5400 = 100 per seen instance for "
+                                                         "one goal)."),
+    num: Optional[int] = hidden_alias("--num-demos", "--num"),
+    split: Split = typer.Option(Split.train, "--split", help="train: the seen instances; test: the unseen ones."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (each demo's seed derives from it and its index)."),
     workers: int = typer.Option(1, "--workers", help="Processes rendering in parallel."),
     shard: str = typer.Option("0/1", "--shard", help="I/N: write only the I-th of N equal slices of the n demos."),
@@ -26,10 +49,11 @@ def generate(
     categories: str = typer.Option("all", "--categories", help="Comma-separated anchor categories, or all."),
     actions: str = typer.Option("all", "--actions", help="Comma-separated action objects, or all."),
     cameras: int = typer.Option(4, "--cameras", help="Cameras on an arc in front of the anchor."),
-    image_size: str = typer.Option("320x240", "--image-size", help="Camera resolution WxH."),
+    image_size: str = image_size_option("320x240"),
     anchor_yaw: float = typer.Option(22.5, "--anchor-yaw", help="Max |yaw| (degrees) of the anchor and its goal; 0: none."),
-    action_cloud: str = typer.Option("full", "--action-cloud", help="full: the object's whole cloud (as the reference); "
-                                                                    "rendered: only what the cameras see."),
+    action_cloud: ActionCloud = typer.Option(ActionCloud.full, "--action-cloud",
+                                             help="full: the object's whole cloud (as the reference); "
+                                                  "rendered: only what the cameras see."),
     action_points: int = typer.Option(200, "--action-points", help="Action points per demo (farthest-point sampled)."),
     anchor_points: int = typer.Option(1800, "--anchor-points", help="Anchor points per demo (farthest-point sampled)."),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
@@ -42,18 +66,18 @@ def generate(
 
     Examples:
       taxpose data generate partnet --goal in -n 5400 -o data/partnet/in.h5 --workers 2
-      taxpose data generate partnet --goal all -n 1400 --split test -o data/partnet/test.h5
+      taxpose data generate partnet --goal all -n 1400 --split test          (data/partnet/all_test.h5)
       taxpose data generate partnet --goal on -n 100 -o on.h5 --objects ~/partnet-mobility/raw
     """
     from taxpose_cli.errors import TaxposeError
     from taxpose_partnet.action_objects import ACTION_OBJECTS
     from taxpose_partnet.demos import Settings
 
+    goal, split, action_cloud = goal.value, split.value, action_cloud.value
+    n = merge_alias(n, 100, num, "--num", "--num-demos")
+    out = out or Path(f"data/partnet/{goal}{'' if split == 'train' else '_' + split}.h5")
     index, count = _parse_shard(shard)
-    try:
-        width, height = (int(v) for v in image_size.lower().split("x"))
-    except ValueError:
-        raise TaxposeError("--image-size", f"{image_size!r} is not WxH, e.g. 320x240") from None
+    width, height = parse_image_size(image_size)
     if workers < 1:
         raise TaxposeError("--workers", f"{workers}; expected ≥ 1")
     settings = Settings(goal=goal, split=split, n=n, seed=seed, objects=str(objects.resolve()) if objects else None,

@@ -19,6 +19,8 @@ from typing import Optional
 
 import typer
 
+from taxpose_cli.options import Device, Precision, device_option, precision_option
+
 CONVENTION = ("each pose maps the action cloud's points, as observed, in the frame of the input files, to "
               "their place along the path in the same frame: p' = R p + t for column vectors (for a row "
               "array P: P @ R.T + t). 4x4 homogeneous, nested lists, row-major; poses[0] is the identity "
@@ -41,8 +43,8 @@ def plan(
     support_z: Optional[float] = typer.Option(None, "--support-z", help="Height of the table plane (default: lowest z of both clouds)."),
     no_support: bool = typer.Option(False, "--no-support", help="No table plane."),
     render: Optional[Path] = typer.Option(None, "--render", help="PNG: anchor red, start blue, goal green, path grey."),
-    device: str = typer.Option("auto", "--device", help="With --model: auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="With --model: auto, fp32 or bf16."),
+    device: Device = device_option("With --model or --task: where the model runs (auto: cuda if available)."),
+    precision: Precision = precision_option("With --model or --task: auto (bf16 where fast), fp32 or bf16."),
     task: Optional[str] = typer.Option(None, "--task", help="With --model, refuse a model trained for another task; "
                                        "without --pose or --model, predict with the task's shipped model."),
 ):
@@ -75,7 +77,7 @@ def plan(
     else:
         from taxpose_cli.inference import Predictor
 
-        predictor = Predictor(model, device, precision, seed, task)
+        predictor = Predictor(model, device.value, precision.value, seed, task)
         T_goal = _orthonormal(np.asarray(predictor.single(action, anchor, goal, None, None)["transform"], dtype=np.float64))
         source = {"model": predictor.model_info, "device": str(predictor.device), "precision": predictor.precision}
     record, result, _ = run_plan(pts_a, pts_b, T_goal, planner=planner, seed=seed, max_checks=max_checks,

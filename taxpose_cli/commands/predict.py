@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from taxpose_cli.inference import CONVENTION, Predictor  # noqa: F401  (CONVENTION: pose.json's, re-exported)
+from taxpose_cli.options import Device, Precision, device_option, precision_option
 
+
+class Combine(str, Enum):  # inference.COMBINE_MODES
+    mean = "mean"
+    robust = "robust"
 
 
 def predict(
@@ -22,13 +28,13 @@ def predict(
     render: Optional[Path] = typer.Option(None, "--render", help="PNG: anchor red, action start blue, predicted green."),
     goal: Optional[str] = typer.Option(None, "--goal", help="Goal name or index (goal-conditioned models)."),
     pairs: Optional[Path] = typer.Option(None, "--pairs", help="Batch mode: an HDF5 dataset of pairs instead of two clouds."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+    device: Device = device_option(),
+    precision: Precision = precision_option(),
     seed: int = typer.Option(0, "--seed", help="Seed of the farthest-point downsampling (ensemble member j: seed + j)."),
     ensemble: int = typer.Option(1, "--ensemble", help="Predict on K farthest-point subsets at once (one batch "
                                  "of K) and combine the K poses: chordal mean of the rotations, mean of the "
                                  "translations."),
-    combine: str = typer.Option("mean", "--combine", help="How --ensemble combines: mean, or robust (the member "
+    combine: Combine = typer.Option(Combine.mean, "--combine", help="How --ensemble combines: mean, or robust (the member "
                                 "farthest from the mean dropped, then the mean of the rest)."),
     task: Optional[str] = typer.Option(None, "--task", help="Refuse a model trained for another task; without "
                                        "--model, use the task's shipped model (e.g. ndf.mug_place)."),
@@ -58,7 +64,7 @@ def predict(
         from taxpose_cli.checkpoint import shipped_model
 
         model = shipped_model(task)
-    predictor = Predictor(model, device, precision, seed, task, ensemble, combine)
+    predictor = Predictor(model, device.value, precision.value, seed, task, ensemble, combine.value)
     if pairs is not None:
         result = predictor.batch(pairs, goal)
     else:

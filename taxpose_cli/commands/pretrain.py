@@ -7,14 +7,16 @@ from typing import List, Optional
 
 import typer
 
+from taxpose_cli.options import Device, Precision, device_option, precision_option
+
 
 def pretrain(
     category: Optional[str] = typer.Option(None, "--category", help="Object category (see --list)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Embedding checkpoint to write, e.g. emb.pt."),
     set_: List[str] = typer.Option([], "--set", help="Override a setting: --set train.steps=3 (repeatable)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in <out>.run/ from its last checkpoint."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16."),
+    device: Device = device_option(),
+    precision: Precision = precision_option(),
     list_: bool = typer.Option(False, "--list", help="List the categories the installed plugins offer."),
 ):
     """Pretrain a category's DGCNN embedding to be SE(3)-invariant (weighted InfoNCE, Eq. 19-21).
@@ -32,6 +34,7 @@ def pretrain(
     from taxpose_cli.pretraining import CloudBank, parse_pretrain_sets
     from taxpose_cli.pretraining import pretrain as run_pretraining
 
+    device, precision = device.value, precision.value
     categories = all_categories()
     console = Console(stderr=True)
     if list_:

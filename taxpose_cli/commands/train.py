@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+
+from taxpose_cli.options import Device, Precision, device_option, precision_option
+
+
+class Method(str, Enum):
+    taxpose = "taxpose"
+    goal_flow = "goal-flow"
 
 
 def train(
@@ -15,8 +23,8 @@ def train(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML or YAML file of settings."),
     set_: List[str] = typer.Option([], "--set", help="Override a setting: --set train.steps=100 (repeatable)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto, fp32 or bf16 (auto: bf16 where fast)."),
+    device: Device = device_option(),
+    precision: Precision = precision_option(),
     task: Optional[str] = typer.Option(None, "--task", help="Task name (default: the dataset's `task` attribute)."),
     pretrained_action: Optional[Path] = typer.Option(None, "--pretrained-action",
                                                      help="Embedding checkpoint of `taxpose pretrain` for the action."),
@@ -24,7 +32,7 @@ def train(
                                                      help="Embedding checkpoint of `taxpose pretrain` for the anchor."),
     freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
                                           help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
-    method: str = typer.Option("taxpose", "--method", help="taxpose, or goal-flow (the Goal Flow baseline)."),
+    method: Method = typer.Option(Method.taxpose, "--method", help="taxpose, or goal-flow (the Goal Flow baseline)."),
     until: Optional[str] = typer.Option(None, "--until",
                                         help="Stop when the validation metrics meet this, e.g. "
                                              "'val_rot_err_deg<=8 and val_trans_err_m<=0.03' (fit_* without --val)."),
@@ -61,6 +69,7 @@ def train(
 
     from taxpose_cli.stopping import metric_names, parse_until
 
+    device, precision = device.value, precision.value
     console = Console(stderr=True)
     known = metric_names("val" if val is not None else "fit")
     if until is not None:
@@ -78,9 +87,7 @@ def train(
         warnings.warn(f"no installed plugin provides task {task_name!r}: using the core defaults", stacklevel=1)
     defaults = dict(found[1].train_defaults) if found else {}
     goal_names = list(ds.info.goal_names)
-    if method not in ("taxpose", "goal-flow", "goal_flow"):
-        raise TaxposeError("--method", f"{method!r}; expected taxpose or goal-flow")
-    method = method.replace("-", "_")
+    method = method.value.replace("-", "_")  # model.method: taxpose or goal_flow
     goal_key = "goal_flow.num_goals" if method == "goal_flow" else "model.num_goals"
     defaults["model.method"] = method
     if goal_names:
