@@ -14,7 +14,7 @@ def test_quick_bench_passes_its_accuracy_check_and_prints_the_bench_line(capsys)
     m = re.fullmatch(r"bench: train_step_s=([\d.]+) infer_ms=([\d.]+) peak_rss_mb=(\d+)", out[-1])
     assert m, out[-1]
     train_s, infer_ms, rss = float(m[1]), float(m[2]), int(m[3])
-    assert 0 < train_s < 60 and 0 < infer_ms < 10_000 and rss > 100
+    assert train_s > 0 and infer_ms > 0 and rss > 100  # no wall-clock bounds: the timings are `make bench`'s to read
     assert any("accuracy check" in line for line in out)
     assert sum(" ok " in line for line in out) == 2  # both precisions within 1° and 5 mm of fp32
 

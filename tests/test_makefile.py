@@ -1,4 +1,6 @@
-"""The Makefile's pipeline targets resolve to the commands the README says they run (`make -n -B`)."""
+"""The Makefile's pipeline targets resolve to the commands the README says they run (`make -n -B`, a dry run:
+nothing is made), and every `taxpose` command line in them parses against the CLI as it is now (its
+subcommands, option names, choices and types), so that renaming an option cannot leave a target behind."""
 
 from __future__ import annotations
 
@@ -62,3 +64,40 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     assert all(f"-m runs/partnet_{g}/model.pt" in per_goal for g in goals)
     _one(lines, "taxpose eval partnet", "-m runs/partnet_gc/model.pt")
     _one(lines, "taxpose eval partnet", "-m runs/partnet_goal_flow/model.pt")
+
+
+def _parse(line: str) -> None:
+    """Parse one `taxpose ...` command line as the CLI would, without running it (make_context: every option
+    converted and checked, required ones present); a parser error fails the test. (Typer carries its own
+    click, so groups and errors are recognised by what they do.)"""
+    import shlex
+
+    import typer
+
+    from taxpose_cli.cli import app
+
+    words = shlex.split(line)[1:]
+    cmd, name = typer.main.get_command(app), "taxpose"
+    while hasattr(cmd, "get_command"):  # a group
+        assert words and not words[0].startswith("-"), (line, "a group needs a subcommand")
+        sub = cmd.get_command(typer.Context(cmd, info_name=name), words[0])
+        assert sub is not None, (line, f"no command {words[0]!r} under {name!r}")
+        cmd, name, words = sub, words[0], words[1:]
+    try:
+        cmd.make_context(name, words)
+    except Exception as err:  # click's UsageError / BadParameter
+        if not hasattr(err, "format_message"):
+            raise
+        pytest.fail(f"{line}\n  {err.format_message()}")
+
+
+def test_every_taxpose_line_of_the_pipelines_parses_against_the_cli():
+    lines = [x for x in _dry("demo", "reproduce-ndf", "reproduce-partnet") if x.startswith("taxpose ")]
+    assert len(lines) > 40
+    for line in lines:
+        _parse(line)
+    # and the check can fail: an option that is gone, a choice that is not one
+    with pytest.raises(pytest.fail.Exception, match="No such option: --num-trials"):
+        _parse("taxpose eval ndf --object mug --num-trials 3")
+    with pytest.raises(pytest.fail.Exception, match="'sideways' is not one of"):
+        _parse("taxpose eval ndf --object mug --pose sideways")
