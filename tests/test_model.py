@@ -177,21 +177,18 @@ def test_losses_vanish_at_the_ground_truth():
     assert float(zero.total) == pytest.approx(float(bad.corr))
 
 
-def test_bf16_correspondences_match_fp32(device):
-    """Under bf16 autocast the correspondences stay close to fp32's and the geometry stays fp32.
+def test_bf16_keeps_the_geometry_in_fp32(device):
+    """Under bf16 autocast the correspondences, weights and pose come out in fp32 (the SVD never runs in bf16).
 
-    (An untrained model's SVD is ill-conditioned, so its poses are compared in the overfit test.)
-    """
+    How close they are to fp32's is checked on a trained model (test_small_model_overfits_one_pair): an
+    untrained one's attention is near-uniform, so its correspondences sit at the anchor's centroid whatever
+    the precision and no bound on them could fail."""
     torch.manual_seed(0)
     model = TAXPose(ModelConfig(**SMALL)).eval().to(device)
     P_a, P_b = (p.to(device) for p in clouds(7))
-    with torch.no_grad():
-        out32 = model(P_a, P_b)
-        with precision_context(device, "bf16"):
-            out16 = model(P_a, P_b)
-    assert out16.T_ab.dtype == torch.float32 and out16.V_a.dtype == torch.float32
-    assert (out16.V_a - out32.V_a).norm(dim=-1).max() < 0.01  # clouds of ~0.1–0.3 m
-    assert (out16.V_b - out32.V_b).norm(dim=-1).max() < 0.01
+    with torch.no_grad(), precision_context(device, "bf16"):
+        out = model(P_a, P_b)
+    assert {t.dtype for t in (out.T_ab, out.V_a, out.V_b, out.w_a, out.w_b)} == {torch.float32}
 
 
 def test_small_model_overfits_one_pair(device):
@@ -224,8 +221,21 @@ def test_small_model_overfits_one_pair(device):
             if rot < 5.0 and tr < 0.01:
                 break
     assert rot < 5.0 and tr < 0.01, f"after {step + 1} steps: {rot:.2f}° {tr * 100:.2f} cm"
-    with torch.no_grad(), precision_context(device, "bf16"):
-        T16 = model.eval()(P_a, P_b).T_ab
+    model.eval()
+    with torch.no_grad():
+        out32 = model(P_a, P_b)
+        with precision_context(device, "bf16"):
+            out16 = model(P_a, P_b)
+    # bf16 against fp32 on the trained model: its correspondences spread over centimetres (the fitted
+    # residuals), so a bf16 path that moved them (a head, the attention, a cast) by anything like that would
+    # show; bf16 itself moves them by a few mm (measured: median 2-3 mm, the worst point 8-11 mm)
+    for name in ("V_a", "V_b"):
+        v32, v16 = getattr(out32, name), getattr(out16, name)
+        spread = (v32 - v32.mean(dim=1, keepdim=True)).norm(dim=-1).median().item()
+        err = (v16 - v32).norm(dim=-1)
+        assert spread > 0.02, (name, spread)
+        assert err.median().item() < 0.1 * spread and err.max().item() < 0.3 * spread, (name, spread, err)
+    T16 = out16.T_ab
     assert se3.rotation_error_deg(T16[:, :3, :3], T_gt[:, :3, :3]).item() < 5.0
     assert se3.translation_error(T16[:, :3, 3], T_gt[:, :3, 3]).item() < 0.01
 
