@@ -129,7 +129,8 @@ def test_the_default_models_are_the_shipped_ones(tmp_path, monkeypatch):
     import taxpose_cli
     from taxpose_cli.checkpoint import models_dir
 
-    assert models_dir() == Path(taxpose_cli.__file__).resolve().parents[1] / "data" / "models"
+    # (resolved: an install may reach the checkout's data/models through a link)
+    assert models_dir().resolve() == Path(taxpose_cli.__file__).resolve().parents[1] / "data" / "models"
     monkeypatch.setenv("TAXPOSE_MODELS", str(tmp_path / "models"))
     result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "bottle", "--trials", "1", *SMALL])
     assert result.exit_code == 2
