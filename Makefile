@@ -74,24 +74,19 @@ $(POSE): $(ACTION) $(ANCHOR) $(MODEL)
 	taxpose predict $(ACTION) $(ANCHOR) -m $(MODEL) -o $(POSE)
 
 # NDF (Table 8 and Table 7): per object and phase 10 training demos, 8 validation demos on the validation
-# instances (their own region of the object families, disjoint from the test instances: `taxpose data objects ndf`); SE(3)-invariant embeddings pretrained per category (App. E.2: an object on its training
-# instances, rack, slab and gripper on the test-time instance); a model per phase from them at the budget
-# settings below (512 points per object; mug 3000 steps: ~70 min each on 2 cores, two at once; bowl and
-# bottle NDF_STEPS_<object>), the shipped float16 mug copies, 100-trial evaluations upright and arbitrary;
-# and the mug models trained from scratch for 1000 steps, drawn against the pretrained ones
-# (results/pretrain_curves_<phase>.png). `OMP_NUM_THREADS=1 make -j2 reproduce-ndf` trains two at once.
-NDF_SET ?= --set sample.num_points=512 --set train.checkpoint_every=100 \
-	--set train.val_every=250 --set train.val_samples=16
-NDF_STEPS_mug ?= 3000
-NDF_STEPS_bowl ?= 1200
-NDF_STEPS_bottle ?= 1200
-# the bowl grasp model sees tilted bowls (harder than upright ones alone) and the bottle place model was resumed
-# from 1200 steps (constant LR: the same as one run of 2000)
-NDF_STEPS_bowl_grasp ?= 2000
-NDF_STEPS_bottle_place ?= 2000
-# the measured bowl place model was trained before the symmetric ground truth (sample.action_symmetry,
-# now the default of bowl and bottle place) and worked without it; pinned so that this remakes what was measured
-NDF_PIN_bowl_place ?= --set sample.action_symmetry=none
+# instances (their own region of the object families, disjoint from the test instances: `taxpose data objects
+# ndf`); SE(3)-invariant embeddings pretrained per category (App. E.2: an object on its training instances,
+# rack, slab and gripper on the test-time instance); a model per phase with the NDF tasks' default recipe
+# (plugins/taxpose_ndf: 512 points, one-cycle 5e-4, 1500 steps, grasp anchors tilted up to 150 deg; ~25 min
+# alone on 2 cores, ~40 min two at once), the shipped int8 copies (data/models/), 100-trial evaluations
+# upright and arbitrary with them; and the mug models trained from scratch for 1000 steps, drawn against the
+# pretrained ones (results/pretrain_curves_<phase>.png, measured with the earlier recipe: NDF_CURVE_SET).
+# `OMP_NUM_THREADS=1 make -j2 reproduce-ndf` trains two at once.
+NDF_SET ?=
+# the shipped mug place model is the issue-20 comparison's one-cycle run, whose schedule ends at step 1200
+NDF_STEPS_mug_place ?= 1200
+NDF_CURVE_SET ?= --set train.lr_schedule=constant --set train.lr=1e-4 --set train.grad_clip=0 \
+	--set train.val_every=250
 PRE_SET ?= --set train.num_points=512
 NDF_OBJECTS = mug bowl bottle
 NDF_RESULTS = $(foreach o,$(NDF_OBJECTS),results/ndf_$(o)_upright.json results/ndf_$(o)_arbitrary.json) \
@@ -110,14 +105,14 @@ data/ndf/%_val.h5:
 data/ndf/%.h5:
 	taxpose data generate ndf --object $(call obj,$*) --phase $(call phase,$*) -n 10 --seed 0 -o $@
 data/emb/mug.pt:
-	taxpose pretrain --category mug -o $@ $(PRE_SET) --set train.steps=1500
+	taxpose pretrain --category mug -o $@ $(PRE_SET) --set train.steps=1000
 data/emb/%.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.steps=500
 # action and anchor embeddings of each phase: place = object on its rack or slab, grasp = gripper on object
 pre_place = --pretrained-action data/emb/$(1).pt --pretrained-anchor data/emb/$(ANCHOR_$(1)).pt
 pre_grasp = --pretrained-action data/emb/gripper.pt --pretrained-anchor data/emb/$(1).pt
-# the mug's evaluated models are the shipped float16 copies; bowl and bottle are evaluated from their runs
-ndf_model = $(if $(filter mug,$(1)),data/models/ndf_mug_$(2).pt,runs/$(1)_$(2)/model.pt)
+# the evaluated models are the shipped int8 copies
+ndf_model = data/models/ndf_$(1)_$(2).pt
 data/models/ndf_%.pt: runs/%/model.pt
 	taxpose export $< -o $@ --weights int8
 define ndf_rules
@@ -128,16 +123,19 @@ results/ndf_$(1)_%.json: $(call ndf_model,$(1),grasp) $(call ndf_model,$(1),plac
 	--grasp-model $(call ndf_model,$(1),grasp) --place-model $(call ndf_model,$(1),place) -o $$@
 endef
 $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
+# Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
-	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_SET) \
+	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \
 	--set train.steps=1000 $(call resume,runs/$*_scratch)
+runs/%_pretrained/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
+	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_pretrained $(NDF_CURVE_SET) \
+	--set train.steps=1000 $(call pre_$(call phase,$*),$(call obj,$*)) $(call resume,runs/$*_pretrained)
 runs/%/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$* $(NDF_SET) \
-	--set train.steps=$(or $(NDF_STEPS_$*),$(NDF_STEPS_$(call obj,$*))) $(call pre_$(call phase,$*),$(call obj,$*)) \
-	$(NDF_PIN_$*) \
+	$(if $(NDF_STEPS_$*),--set train.steps=$(NDF_STEPS_$*)) $(call pre_$(call phase,$*),$(call obj,$*)) \
 	$(call resume,runs/$*)
-results/pretrain_curves_%.png: runs/mug_%/model.pt runs/mug_%_scratch/model.pt
-	$(PYTHON) -m taxpose_cli.curves "from scratch=runs/mug_$*_scratch" "pretrained embeddings=runs/mug_$*" \
+results/pretrain_curves_%.png: runs/mug_%_pretrained/model.pt runs/mug_%_scratch/model.pt
+	$(PYTHON) -m taxpose_cli.curves "from scratch=runs/mug_$*_scratch" "pretrained embeddings=runs/mug_$*_pretrained" \
 	--max-step 1000 --title "ndf.mug_$*: validation on unseen mugs" -o $@ --json results/pretrain_curves_$*.json
 
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,

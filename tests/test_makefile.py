@@ -36,14 +36,20 @@ def test_reproduce_ndf_trains_and_evaluates_every_object_from_its_embeddings():
         assert "--pretrained-action data/emb/gripper.pt" in grasp and f"--pretrained-anchor data/emb/{obj}.pt" in grasp
         for pose in ("upright", "arbitrary"):
             ev = _one(lines, "taxpose eval ndf", f"--object {obj} ", f"--pose {pose}")
-            model = "data/models/ndf_mug_{}.pt" if obj == "mug" else f"runs/{obj}_{{}}/model.pt"
+            model = f"data/models/ndf_{obj}_{{}}.pt"  # the shipped int8 copies
             assert "--trials 100" in ev
             assert f"--grasp-model {model.format('grasp')}" in ev and f"--place-model {model.format('place')}" in ev
         _one(lines, "taxpose pretrain", f"--category {obj} ")
-    assert _one(lines, "-o runs/mug_place ").count("train.steps=3000") == 1
-    for phase in ("place", "grasp"):  # Table 7: the scratch runs take no embedding
-        assert "--pretrained" not in _one(lines, "taxpose train", f"-o runs/mug_{phase}_scratch ")
-    assert len([x for x in lines if x.startswith("taxpose export")]) == 2  # only the mug models ship
+    # the shipped mug place model's schedule ends at 1200; the others take the task default (1500)
+    assert _one(lines, "-o runs/mug_place ").count("train.steps=1200") == 1
+    assert "train.steps" not in _one(lines, "-o runs/mug_grasp ")
+    for phase in ("place", "grasp"):  # Table 7: the scratch runs take no embedding, the pretrained ones do;
+        scratch = _one(lines, "taxpose train", f"-o runs/mug_{phase}_scratch ")  # both on the same recipe
+        pretrained = _one(lines, "taxpose train", f"-o runs/mug_{phase}_pretrained ")
+        assert "--pretrained" not in scratch and "--pretrained-action" in pretrained
+        assert scratch.split("--set", 1)[1].split("--pretrained")[0].strip() in pretrained
+    exports = [x for x in lines if x.startswith("taxpose export")]
+    assert len(exports) == 6 and all("--weights int8" in x for x in exports)  # all six ship
     # every demo set is made with the generator's defaults (grasp demos see the gripper parked); validation
     # demos on the validation instances, never on the test ones
     for obj in ("mug", "bowl", "bottle"):
