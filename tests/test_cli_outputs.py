@@ -110,7 +110,11 @@ def test_models_lists_the_shipped_models(tmp_path, monkeypatch):
 def test_predict_without_a_model_names_the_shipped_ones(pair):
     code, text = _run("predict", *pair)
     assert code == 2 and text.startswith("error: --model: missing")
-    assert "shipped: ndf.mug_grasp, ndf.mug_place" in text
+    from taxpose_cli.checkpoint import models_dir
+
+    tasks = sorted(f.stem.replace("_", ".", 1) for f in models_dir().glob("*.pt"))
+    assert {"ndf.mug_grasp", "ndf.mug_place"} <= set(tasks)
+    assert f"shipped: {', '.join(tasks)})" in text
 
 
 def test_plan_takes_device_precision_and_task_like_predict(tmp_path, pair):
