@@ -145,17 +145,17 @@ def export_model(src: str | os.PathLike, dst: str | os.PathLike, weights: str = 
     payload = {k: v for k, v in data.items()
                if k not in TRAINING_STATE + ("format", "taxpose_version", "kind", "quant")}
     state = model_state(data, src)
-    if weights == "float16":
-        payload["model"] = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
-    elif weights == "int8":
-        payload["model"], payload["quant"] = {}, {}
+    if weights == "float32":
+        payload["model"] = state
+    else:  # float16, and int8 for the weights int8_weight names (their scales under "quant")
+        payload["model"], quant = {}, {}
         for k, v in state.items():
-            if int8_weight(k, v):
-                payload["model"][k], payload["quant"][k] = quantize_int8(v)
+            if weights == "int8" and int8_weight(k, v):
+                payload["model"][k], quant[k] = quantize_int8(v)
             else:
                 payload["model"][k] = v.half() if v.is_floating_point() else v
-    else:
-        payload["model"] = state
+        if quant:
+            payload["quant"] = quant
     save_checkpoint(dst, payload)
     return payload
 

@@ -90,6 +90,8 @@ def test_the_enums_agree_with_the_values_the_code_accepts():
     # (the packages' hook functions shadow their modules' names: import the modules by name)
     ndf, pn_eval, pn_gen = map(importlib.import_module, ("taxpose_ndf.commands", "taxpose_partnet.evaluate",
                                                          "taxpose_partnet.generate"))
+    from taxpose_cli.checkpoint import WEIGHT_FORMATS
+    from taxpose_cli.commands.export import WeightFormat
     from taxpose_cli.commands.predict import Combine
     from taxpose_cli.commands.train import Method
     from taxpose_cli.inference import COMBINE_MODES
@@ -100,7 +102,7 @@ def test_the_enums_agree_with_the_values_the_code_accepts():
     from taxpose_ndf.shapes import SPLIT_NAMES
 
     values = lambda enum: tuple(m.value for m in enum)  # noqa: E731
-    assert values(Combine) == COMBINE_MODES
+    assert values(Combine) == COMBINE_MODES and values(WeightFormat) == WEIGHT_FORMATS
     assert tuple(v.replace("-", "_") for v in values(Method)) == METHODS
     assert values(ndf.NDFObject) == CATEGORIES and values(ndf.Protocol) == PROTOCOLS
     assert values(ndf.GripperView) == GRIPPER_VIEWS and values(ndf.Split) == SPLIT_NAMES
