@@ -18,6 +18,7 @@ from taxpose_cli.commands import models as models_cmd
 from taxpose_cli.commands import plan as plan_cmd
 from taxpose_cli.commands import predict as predict_cmd
 from taxpose_cli.commands import pretrain as pretrain_cmd
+from taxpose_cli.commands import segment as segment_cmd
 from taxpose_cli.commands import tasks as tasks_cmd
 from taxpose_cli.commands import train as train_cmd
 from taxpose_cli.commands.plugin_hooks import HookAwareGroup
@@ -72,6 +73,7 @@ app.command("models")(models_cmd.models)
 app.add_typer(data_cmd.app, name="data")
 app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)
+app.command("segment")(segment_cmd.segment)
 app.command("predict")(predict_cmd.predict)
 app.command("plan")(plan_cmd.plan)
 app.command("export")(export_cmd.export)

@@ -208,9 +208,15 @@ class Predictor:
         return T if batch else T[0]
 
     def single(self, action: Path, anchor: Path, goal, moved: Path | None, render: Path | None) -> dict:
-        from taxpose_cli.cloud_io import read_cloud, write_cloud
+        from taxpose_cli.cloud_io import read_cloud
 
-        pts_a, pts_b = read_cloud(action), read_cloud(anchor)
+        return self.single_points(read_cloud(action), read_cloud(anchor), action, anchor, goal, moved, render)
+
+    def single_points(self, pts_a, pts_b, action, anchor, goal, moved: Path | None, render: Path | None) -> dict:
+        """As :meth:`single`, from clouds (K, 3) already read; ``action`` and ``anchor`` name them."""
+        from taxpose_cli.cloud_io import write_cloud
+
+        action, anchor = Path(str(action)), Path(str(anchor))
         goal_i = self.goal_index(goal)
         spread: list = []
         T = self.pose(pts_a, pts_b, goal_i, action, anchor, spread)

@@ -153,6 +153,14 @@ def evaluate(
     protocol: Protocol = typer.Option(Protocol.ndf_original_v1, "--protocol",
                                       help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
                                            "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
+    depth_noise: float = typer.Option(0.0, "--depth-noise", help="Depth noise of the cameras: the standard "
+                                      "deviation (m) at 1 m, growing with depth squared (0.002: 2 mm at 1 m)."),
+    depth_dropout: float = typer.Option(0.0, "--depth-dropout", help="Fraction of camera pixels dropped at random."),
+    flying_pixels: float = typer.Option(0.0, "--flying-pixels", help="Fraction of depth-edge pixels that fly: their "
+                                        "depth blended toward the neighbour's across the edge."),
+    unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
+                                     "the robot) split by `taxpose segment`'s pipeline with the task's rule, not "
+                                     "the simulator's masks; records the split's precision and recall."),
 ):
     """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall, overall_mp).
 
@@ -196,6 +204,17 @@ def evaluate(
                 "model_info": info}
     if ensemble != 1:  # absent = 1: results.json of single predictions keep their settings as they were
         settings["ensemble"] = ensemble
+    try:
+        from taxpose_cli.sensor import DepthNoise
+
+        noise = DepthNoise(sigma=depth_noise, dropout=depth_dropout, flying=flying_pixels)
+    except ValueError as err:
+        raise TaxposeError("--depth-noise", str(err)) from None
+    if noise.active:  # absent when off, as ensemble
+        settings["depth_noise"] = {"sigma": noise.sigma, "dropout": noise.dropout, "flying": noise.flying,
+                                   "edge": noise.edge}
+    if unsegmented:
+        settings["unsegmented"] = True
     if render:
         render.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)
@@ -232,6 +251,11 @@ def _table(console, r: dict) -> None:
     t.add_row("overall@t (m)", "  ".join(f"{k}: {v:.2f}" for k, v in r["overall_at"].items()))
     t.add_row("outcomes", ", ".join(f"{k} {v}" for k, v in r["outcomes"].items()))
     t.add_row("re-drawn trials", str(r["redrawn"]))
+    if r.get("segmentation"):
+        g = r["segmentation"]
+        cells = [f"{role} P {g[role]['precision']:.3f} R {g[role]['recall']:.3f}" for role in ("object", "anchor")
+                 if g[role]["precision"] is not None]
+        t.add_row("segmentation", ", ".join(cells + [f"refused {g['refused']}"]))
     extra = f" (executed place {r['executed']['seconds_mean']:.1f} s of it)" if mp else ""
     t.add_row("time per trial", f"{r['timing']['seconds_per_trial']:.1f} s{extra}")
     console.print(t)

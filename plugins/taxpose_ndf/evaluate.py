@@ -18,6 +18,10 @@ physics, whose figures are the ceiling a model can reach.
 picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.
 Each trial records ``start_tilt_deg``, the angle between the object's own up axis and world +z at the start;
 the summary gives success by 30° start-tilt bins (``by_start_tilt``).
+Sensor realism: ``settings["depth_noise"]`` (the fields of :class:`taxpose_cli.sensor.DepthNoise`) corrupts every
+camera's depth image, from the trial's own stream NOISE_STREAM; ``settings["unsegmented"]`` gives the models
+not the simulator's masks but the cameras' whole scene (less the robot) split by :func:`segment_trial`, the
+rule fixed for the task, and records the split's point precision and recall against the masks per trial.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ GRASP_DEFINITION = {
 }
 MAX_REDRAWS = 20
 PLACE_KINDS = ("penetrates", "falls", "misses")
-ORACLE_STREAM, PLAN_STREAM = 1, 2  # extra words of a trial's seed sequence (its own rng is left as it was)
+ORACLE_STREAM, PLAN_STREAM, NOISE_STREAM = 1, 2, 3  # extra words of a trial's seed sequence (its own rng is left as it was)
 _state: dict = {}
 
 
@@ -107,6 +111,44 @@ def oracle_poses(rec: dict, T_obj: np.ndarray, H0: np.ndarray) -> tuple[np.ndarr
     return T_grasp, T_place
 
 
+def depth_noise(settings: dict):
+    """The trial's :class:`taxpose_cli.sensor.DepthNoise`, or None (no ``depth_noise`` setting)."""
+    from taxpose_cli.sensor import DepthNoise
+
+    d = settings.get("depth_noise")
+    return DepthNoise(**d) if d else None
+
+
+def capture(scene, settings: dict, index: int, attempt: int) -> dict:
+    """The cameras' clouds of trial ``index`` (draw ``attempt``), with the depth noise of the settings, drawn from
+    the trial's NOISE_STREAM (the trial's own rng is not touched), and the whole scene when unsegmented."""
+    noise = depth_noise(settings)
+    rng = None
+    if noise is not None:
+        words = [settings["seed"], index, attempt, NOISE_STREAM]
+        rng = np.random.default_rng(np.random.SeedSequence(words))
+    return scene.capture(noise, rng, full=bool(settings.get("unsegmented")))
+
+
+def segment_trial(clouds: dict, category: str, where: str):
+    """Split the scene the cameras saw (``capture(full=True)``) by the task's fixed rule: the table's box
+    above its top, the table plane removed, the object the cluster nearest the middle of the start region
+    (5 cm above the table), the anchor everything else. Returns (object points, anchor points, record)."""
+    from taxpose_cli.segmentation import Selection, SegmentSettings, precision_recall, segment_scene
+    from taxpose_ndf.checks import START
+    from taxpose_ndf.scene import SCENE_LABELS, TABLE_TOP, TABLE_X, TABLE_Y
+
+    (x0, x1), (y0, y1), _ = START[category]
+    near = ((x0 + x1) / 2, (y0 + y1) / 2, TABLE_TOP + 0.05)
+    settings = SegmentSettings(crop=((TABLE_X[0], TABLE_Y[0], TABLE_TOP - 0.02), (TABLE_X[1], TABLE_Y[1], TABLE_TOP + 0.8)))
+    seg = segment_scene(clouds["scene"], settings, Selection(action="near", action_point=near), where)
+    labels = clouds["scene_labels"]
+    record = {"object": precision_recall(seg.action, labels == SCENE_LABELS["object"]),
+              "anchor": precision_recall(seg.anchor, labels == SCENE_LABELS["anchor"]),
+              "clusters": len(seg.report["clusters"])}
+    return clouds["scene"][seg.action], clouds["scene"][seg.anchor], record
+
+
 def draw_trial(index: int):
     """The trial's scene, drawn until the object's cloud has enough points: (rng, record, clouds, hold)."""
     s, scene, library = _state["settings"], _state["scene"], _state["library"]
@@ -117,7 +159,7 @@ def draw_trial(index: int):
         start = sample_start(s["object"], s["pose"], rng, scene.protocol)
         scene.reset()
         hold = start_object(scene, library.get(instance), start)
-        clouds = scene.capture()
+        clouds = capture(scene, s, index, attempt)
         if len(clouds["object"]) >= CLOUD_POINTS:
             record = {"trial": index, "attempts": attempt + 1, "instance": instance, "scale": start.scale,
                       "start": start.T.tolist(), "start_tilt_deg": start_tilt_deg(scene.object_pose()),
@@ -135,10 +177,25 @@ def run_trial(index: int) -> dict:
     t0 = time.perf_counter()
     s, scene = _state["settings"], _state["scene"]
     rng, rec, clouds, hold = draw_trial(index)
-    obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) for k in ("object", "anchor", "gripper"))
+    usable = True
+    if s.get("unsegmented"):
+        from taxpose_cli.errors import TaxposeError
+
+        try:
+            seen_obj, seen_anchor, rec["segmentation"] = segment_trial(clouds, s["object"], f"trial {index}")
+        except TaxposeError as err:  # the split refused the scene: the models get nothing to act on
+            rec["segmentation"] = {"error": str(err)}
+            usable = False
+        if usable and min(len(seen_obj), len(seen_anchor)) < 3:
+            rec["segmentation"]["error"] = "a cluster with fewer than 3 points"
+            usable = False
+        if usable:
+            clouds = {**clouds, "object": seen_obj, "anchor": seen_anchor}
+    obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) if usable or k == "gripper" else None
+                            for k in ("object", "anchor", "gripper"))
     T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
     oracle = oracle_poses(rec, T_obj, H0) if s.get("oracle") else None
-    T_g = oracle[0] if oracle else _predict(_state["grasp"], gripper, obj)
+    T_g = oracle[0] if oracle else (_predict(_state["grasp"], gripper, obj) if usable else None)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}
     else:
@@ -147,7 +204,7 @@ def run_trial(index: int) -> dict:
         scene.p.removeConstraint(hold, physicsClientId=scene.cid)
     executed = s.get("executed", False)
     saved = scene.p.saveState(physicsClientId=scene.cid) if executed and grasp["grasp"] else None
-    T_p = oracle[1] if oracle else _predict(_state["place"], obj, anchor)
+    T_p = oracle[1] if oracle else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_p is None:
         place = {"place": False, "strict": False, "penetration": 0.0, "touched": False}
         kind = "misses"
@@ -242,6 +299,23 @@ def summarize(records: list[dict], settings: dict) -> dict:
             "redrawn": "trials re-drawn because the object's cloud had fewer than 1024 points",
         },
     }
+    out["depth_noise"] = settings.get("depth_noise")
+    if settings.get("unsegmented"):
+        segs = [r["segmentation"] for r in records]
+        done = [g for g in segs if "error" not in g]
+        avg = lambda role, k: float(np.mean([g[role][k] for g in done])) if done else None  # noqa: E731
+        out["segmentation"] = {"trials": len(segs), "refused": len(segs) - len(done),
+                               **{role: {k: avg(role, k) for k in ("precision", "recall")}
+                                  for role in ("object", "anchor")}}
+        out["definitions"]["segmentation"] = (
+            "unsegmented: the cameras' scene (less the robot) split by `taxpose segment`'s pipeline with the "
+            "task's rule (segment_trial); precision and recall of the object's and the anchor's points against "
+            "the simulator's masks, means over the trials it did not refuse; a refused trial fails")
+    if settings.get("depth_noise"):
+        out["definitions"]["depth_noise"] = (
+            "per camera pixel: Gaussian depth error of sigma (m) at 1 m growing with depth squared, a fraction "
+            "dropout of pixels dropped, and at depth edges (a jump over edge m) a fraction flying of pixels "
+            "blended toward the neighbour's depth (taxpose_cli.sensor)")
     out.update(place_mp=None, overall_mp=None)
     if settings.get("executed"):
         tried = [r for r in records if r["place_mp_kind"] != "no_grasp"]

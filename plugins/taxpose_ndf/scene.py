@@ -58,6 +58,7 @@ CAM_TARGET, CAM_DISTANCE, CAM_PITCH, CAM_YAWS, CAM_FOV = (0.5, 0.0, 1.1), 0.9, -
 NEAR, FAR = 0.01, 10.0
 SOLVER_ITERATIONS = 200
 CLOUD_POINTS = 1024
+SCENE_LABELS = {"other": 0, "object": 1, "anchor": 2}  # capture(full=True)'s truth per point
 
 
 class Scene:
@@ -231,8 +232,17 @@ class Scene:
                                             physicsClientId=self.cid))
 
     # -- cameras ----------------------------------------------------------------------------------
-    def capture(self) -> dict[str, np.ndarray]:
-        """Segmented world-frame points of the 4 cameras: {"object", "anchor", "gripper"} -> (K, 3)."""
+    def capture(self, noise=None, rng: np.random.Generator | None = None,
+                full: bool = False) -> dict[str, np.ndarray]:
+        """World-frame points of the 4 cameras, segmented by the simulator's masks: {"object", "anchor",
+        "gripper"} -> (K, 3).
+
+        ``noise`` (a :class:`taxpose_cli.sensor.DepthNoise`) corrupts each camera's depth image first, drawing
+        from ``rng``; a pixel keeps its mask label wherever its noisy depth puts it (a flying pixel of the
+        object's edge is an object point in the air). ``full`` adds the unsegmented scene as the cameras see
+        it, less the robot (masked by its known body, as a real system masks its arm from its kinematics):
+        "scene" (K, 3) and "scene_labels" (K,) int8, the simulator's truth per point (SCENE_LABELS).
+        """
         p = self.p
         inv = [np.linalg.inv(np.array(self.proj).reshape(4, 4).T @ np.array(v).reshape(4, 4).T)
                for v in self.views]
@@ -240,12 +250,24 @@ class Scene:
         u, v = np.meshgrid(np.arange(W), np.arange(H))
         ndc_xy = np.stack([(2 * u + 1) / W - 1, 1 - (2 * v + 1) / H], -1).reshape(-1, 2)
         out = {"object": [], "anchor": [], "gripper": []}
+        if full:
+            out.update(scene=[], scene_labels=[])
+        noisy = noise is not None and noise.active
+        if noisy and rng is None:
+            raise ValueError("depth noise needs a random generator")
         for view, M in zip(self.views, inv):
             _, _, _, depth, seg = p.getCameraImage(W, H, view, self.proj, renderer=p.ER_TINY_RENDERER,
                                                    flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
                                                    physicsClientId=self.cid)
-            depth, seg = np.asarray(depth).reshape(-1), np.asarray(seg).reshape(-1)
+            depth, seg = np.asarray(depth, dtype=np.float64).reshape(-1), np.asarray(seg).reshape(-1)
             ok = (seg >= 0) & (depth < 1.0)
+            if noisy:
+                from taxpose_cli.sensor import depth_buffer, linear_depth
+
+                z, ok2 = noise.apply(linear_depth(depth, NEAR, FAR).reshape(H, W), ok.reshape(H, W), rng)
+                z = np.clip(z.reshape(-1), NEAR * 1.001, FAR * 0.999)
+                depth = np.where(ok, depth_buffer(z, NEAR, FAR), depth)
+                ok = ok & ok2.reshape(-1)
             body, link = seg & ((1 << 24) - 1), (seg >> 24) - 1
             clip = np.c_[ndc_xy, 2 * depth - 1, np.ones_like(depth)]
             world = clip @ M.T
@@ -255,6 +277,12 @@ class Scene:
                      "gripper": ok & (body == self.robot.body) & np.isin(link, self.robot.GRIPPER_LINKS)}
             for k, m in masks.items():
                 out[k].append(world[m])
+            if full:
+                seen = ok & (body != self.robot.body)
+                lab = np.zeros(len(seg), dtype=np.int8)
+                lab[masks["object"]], lab[masks["anchor"]] = SCENE_LABELS["object"], SCENE_LABELS["anchor"]
+                out["scene"].append(world[seen])
+                out["scene_labels"].append(lab[seen])
         return {k: np.concatenate(v) for k, v in out.items()}
 
 
