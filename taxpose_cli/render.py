@@ -141,3 +141,22 @@ def finish_figure(fig, path, title: str | None = None) -> None:
             fig.savefig(tmp, format="png")
     except OSError as err:
         raise TaxposeError(path, f"cannot write image: {err.strerror or err}") from None
+
+
+def render_segmentation(path: str | os.PathLike, points: np.ndarray, labels: np.ndarray, action: np.ndarray,
+                        anchor: np.ndarray, title: str | None = None) -> None:
+    """Two views of a split scene (:func:`taxpose_cli.segmentation.segment_scene`): the action green, the anchor
+    red, the support plane light grey, other clusters blue, the points dropped as outliers or noise black.
+    Each layer is evenly subsampled to MAX_POINTS."""
+    P = np.asarray(points, dtype=np.float64)
+    keep = labels != -1  # cropped points are far away: they would shrink the picture to nothing
+    layers = []
+    for mask, name, style in (
+            ((labels == -2) & keep, "support plane", dict(s=1, color="#d0d0d0")),
+            ((labels >= 0) & ~action & ~anchor, "other clusters", dict(s=2, color="#4a7bd0")),
+            (np.isin(labels, (-3, -4)), "outliers / noise", dict(s=3, color="black")),
+            (anchor, "anchor", dict(s=3, color=COLORS["anchor"])),
+            (action, "action", dict(s=3, color=COLORS["pred"]))):
+        if mask.any():
+            layers.append((subsample(P[mask]), f"{name} ({int(mask.sum())})", style))
+    finish_figure(views_figure(layers), Path(path), title)

@@ -49,7 +49,7 @@ class SegmentSettings:
     plane_distance: float = 0.005
     plane_iterations: int = 500
     outlier_neighbours: int = 20
-    outlier_std: float = 2.0  # 0 turns the statistical outlier removal off
+    outlier_std: float = 3.0  # 0 turns the statistical outlier removal off (2.0 drops 6 % of a mug, its handle first)
     voxel: float = 0.004
     eps: float = 0.02  # DBSCAN's neighbourhood radius (on voxel centres)
     min_points: int = 5  # DBSCAN's core-point count (voxels)

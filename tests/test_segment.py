@@ -136,8 +136,9 @@ def test_segment_cli_writes_both_clouds_and_the_report(tmp_path):
     write_cloud(scene, P)
     a, b, rep = tmp_path / "a.ply", tmp_path / "b.npy", tmp_path / "seg.json"
     res = runner.invoke(app, ["segment", str(scene), "-o", str(a), "--anchor-out", str(b), "--report", str(rep),
-                              "--action-near", "0,0,0.05"])
+                              "--action-near", "0,0,0.05", "--render", str(tmp_path / "seg.png")])
     assert res.exit_code == 0, res.output
+    assert (tmp_path / "seg.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = json.loads(rep.read_text())
     assert report["action"]["points"] == len(read_cloud(a)) and report["anchor"]["points"] == len(read_cloud(b))
     got_a = read_cloud(a)

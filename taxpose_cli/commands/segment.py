@@ -99,7 +99,7 @@ def min_cluster_option():
 
 
 def outlier_std_option():
-    return typer.Option(2.0, "--outlier-std", help="Statistical outlier removal: drop points whose mean "
+    return typer.Option(3.0, "--outlier-std", help="Statistical outlier removal: drop points whose mean "
                         "distance to 20 neighbours is more than this many standard deviations above the mean "
                         "(0: off).")
 
@@ -182,6 +182,8 @@ def segment(
     min_cluster: int = min_cluster_option(),
     outlier_std: float = outlier_std_option(),
     seed: int = typer.Option(0, "--seed", help="Seed of the plane's RANSAC."),
+    render: Optional[Path] = typer.Option(None, "--render", help="PNG: the action green, the anchor red, the plane "
+                                          "grey, other clusters blue, outliers black."),
 ):
     """Split SCENE into the action's and the anchor's clouds: crop, remove the support plane, drop outliers,
     cluster, then pick the action by the rule you name and the anchor (by default everything else).
@@ -195,13 +197,17 @@ def segment(
     from taxpose_cli.cloud_io import write_cloud
     from taxpose_cli.errors import atomic_write, check_writable
 
-    for target in (out, anchor_out) + ((Path(report),) if report != "-" else ()):
+    for target in (out, anchor_out) + ((Path(report),) if report != "-" else ()) + ((render,) if render else ()):
         check_writable(target)
     points, seg = scene_split(scene, action_near, action_rule, anchor_rule, anchor_near, anchor_clusters,
                               split_axis, split_at, gap, crop, up, plane, plane_distance, eps, voxel, min_cluster,
                               outlier_std, seed)
     write_cloud(out, points[seg.action])
     write_cloud(anchor_out, points[seg.anchor])
+    if render is not None:
+        from taxpose_cli.render import render_segmentation
+
+        render_segmentation(render, points, seg.labels, seg.action, seg.anchor, title=f"{scene.name}: segmented")
     text = json.dumps({"scene": str(scene), "action_out": str(out), "anchor_out": str(anchor_out), **seg.report},
                       indent=1) + "\n"
     if report == "-":
