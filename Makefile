@@ -8,7 +8,7 @@ ANCHOR ?= anchor.ply
 POSE ?= pose.json
 SET ?=
 
-.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf reproduce-partnet clean
+.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf reproduce-ablations reproduce-partnet clean
 
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0), the Debian package libusb-1.0-0"
@@ -21,6 +21,8 @@ help:
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
 	@echo "                                     (~25 min each alone, ~40-60 two at once), int8 exports, 100-trial"
 	@echo "                                     evals, Table 7's curves (~4 h on 2 cores)"
+	@echo "make reproduce-ablations             Tables 5-7 on mug place: a run per ablated setting (the shipped recipe,"
+	@echo "                                     ~40 min each two at once), 100 upright trials each, curves (~5 h)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
 	@echo "                                     errors (~2 h on 2 cores)"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16), their kernel floor"
@@ -138,6 +140,43 @@ runs/%/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 results/pretrain_curves_%.png: runs/mug_%_pretrained/model.pt runs/mug_%_scratch/model.pt
 	$(PYTHON) -m taxpose_cli.curves "from scratch=runs/mug_$*_scratch" "pretrained embeddings=runs/mug_$*_pretrained" \
 	--max-step 1000 --title "ndf.mug_$*: validation on unseen mugs" -o $@ --json results/pretrain_curves_$*.json
+
+# Ablations (Tables 5, 6 and 7, issue 17) on upright mug hanging: each row is a mug place run that differs from
+# the shipped place model's (runs/mug_place: the NDF recipe, NDF_STEPS_mug_place steps, pretrained mug and rack
+# embeddings) only in its settings, with the same demos, validation set, seed and step count (the budget cap);
+# each is evaluated on 100 upright test trials, seed 0, teleported, with the shipped grasp model. `scratch` is
+# also Table 7's from-scratch run (python -m taxpose_cli.time_to_bar on it and on runs/mug_place).
+# The 16-dim row pretrains 16-dim embeddings (data/emb/<category>_16.pt).
+ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16
+ABL_SET_dot = --set model.correspondence=dot
+ABL_SET_noresid = --set model.residuals=false
+ABL_SET_uniform = --set model.weights=uniform
+ABL_SET_frozen = --freeze-embedding
+ABL_SET_mlp = --set model.cross=mlp
+ABL_SET_emb16 = --set model.emb_dims=16
+ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
+ABL_PRE_dot = $(call ABL_PRE,)
+ABL_PRE_noresid = $(call ABL_PRE,)
+ABL_PRE_uniform = $(call ABL_PRE,)
+ABL_PRE_frozen = $(call ABL_PRE,)
+ABL_PRE_scratch =
+ABL_PRE_mlp = $(call ABL_PRE,)
+ABL_PRE_emb16 = $(call ABL_PRE,_16)
+ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
+reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) results/ablations/curves.png
+data/emb/%_16.pt:
+	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.emb_dims=16 \
+	--set train.steps=$(if $(filter mug,$*),1000,500)
+runs/abl_%_place/model.pt: data/ndf/mug_place.h5 data/ndf/mug_place_val.h5 data/emb/mug.pt data/emb/rack.pt
+	$(if $(filter emb16,$*),$(MAKE) data/emb/mug_16.pt data/emb/rack_16.pt)
+	taxpose train data/ndf/mug_place.h5 --val data/ndf/mug_place_val.h5 -o runs/abl_$*_place $(NDF_SET) \
+	--set train.steps=$(NDF_STEPS_mug_place) $(ABL_SET_$*) $(ABL_PRE_$*) $(call resume,runs/abl_$*_place)
+results/ablations/%.json: runs/abl_%_place/model.pt data/models/ndf_mug_grasp.pt
+	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
+	--grasp-model data/models/ndf_mug_grasp.pt --place-model $< -o $@
+results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
+	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
+	-o $@ --json results/ablations/curves.json
 
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,
 # 280 test pairs on the unseen ones; TAX-Pose GC at the budget settings below (batch 8, 1024 anchor points
