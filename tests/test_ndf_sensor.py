@@ -43,6 +43,18 @@ def test_unsegmented_scene_splits_into_the_mug_and_the_rack(models):
     assert r["overall"] == 1.0
 
 
+def test_save_scenes_writes_what_the_cameras_saw(models, tmp_path):
+    from taxpose_cli.cloud_io import read_cloud
+    from taxpose_ndf.scene import POST_TOP
+
+    r = E.run_eval(_settings(models, trials=1, oracle=True, save_scenes=str(tmp_path)))
+    P = read_cloud(tmp_path / "trial_000_scene.ply")
+    pts = r["per_trial"][0]["points"]
+    assert len(P) > pts["object"] + pts["anchor"]  # the table and the floor too
+    # nothing above the rack's post: the parked hand there (and the rest of the arm) is masked
+    assert (P[:, 2] > POST_TOP + 0.01).sum() == 0 and pts["gripper"] > 1000
+
+
 def test_depth_noise_is_drawn_from_the_trials_own_stream(models):
     noisy = {"sigma": 0.002, "dropout": 0.05, "flying": 0.2, "edge": 0.02}
     E._init(_settings(models, depth_noise=noisy))

@@ -158,6 +158,8 @@ def evaluate(
     depth_dropout: float = typer.Option(0.0, "--depth-dropout", help="Fraction of camera pixels dropped at random."),
     flying_pixels: float = typer.Option(0.0, "--flying-pixels", help="Fraction of depth-edge pixels that fly: their "
                                         "depth blended toward the neighbour's across the edge."),
+    save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
+                                               "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
                                      "the robot) split by `taxpose segment`'s pipeline with the task's rule, not "
                                      "the simulator's masks; records the split's precision and recall."),
@@ -215,6 +217,9 @@ def evaluate(
                                    "edge": noise.edge}
     if unsegmented:
         settings["unsegmented"] = True
+    if save_scenes:
+        save_scenes.mkdir(parents=True, exist_ok=True)
+        settings["save_scenes"] = str(save_scenes)
     if render:
         render.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)

@@ -127,7 +127,7 @@ def capture(scene, settings: dict, index: int, attempt: int) -> dict:
     if noise is not None:
         words = [settings["seed"], index, attempt, NOISE_STREAM]
         rng = np.random.default_rng(np.random.SeedSequence(words))
-    return scene.capture(noise, rng, full=bool(settings.get("unsegmented")))
+    return scene.capture(noise, rng, full=bool(settings.get("unsegmented") or settings.get("save_scenes")))
 
 
 def segment_trial(clouds: dict, category: str, where: str):
@@ -177,6 +177,10 @@ def run_trial(index: int) -> dict:
     t0 = time.perf_counter()
     s, scene = _state["settings"], _state["scene"]
     rng, rec, clouds, hold = draw_trial(index)
+    if s.get("save_scenes"):  # what the cameras saw, less the robot: `taxpose segment`'s input
+        from taxpose_cli.cloud_io import write_cloud
+
+        write_cloud(Path(s["save_scenes"]) / f"trial_{index:03d}_scene.ply", clouds["scene"])
     usable = True
     if s.get("unsegmented"):
         from taxpose_cli.errors import TaxposeError
