@@ -158,6 +158,9 @@ def evaluate(
     depth_dropout: float = typer.Option(0.0, "--depth-dropout", help="Fraction of camera pixels dropped at random."),
     flying_pixels: float = typer.Option(0.0, "--flying-pixels", help="Fraction of depth-edge pixels that fly: their "
                                         "depth blended toward the neighbour's across the edge."),
+    grasp_twins: bool = typer.Option(False, "--grasp-twins/--no-grasp-twins", help="Grasp the predicted hand "
+                                     "pose or its twin turned 180° about the approach axis, whichever the arm "
+                                     "reaches better at pre-grasp, grasp, lift, pre-place and place."),
     save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
                                                "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
@@ -215,6 +218,8 @@ def evaluate(
     if noise.active:  # absent when off, as ensemble
         settings["depth_noise"] = {"sigma": noise.sigma, "dropout": noise.dropout, "flying": noise.flying,
                                    "edge": noise.edge}
+    if grasp_twins:
+        settings["grasp_twins"] = True
     if unsegmented:
         settings["unsegmented"] = True
     if save_scenes:

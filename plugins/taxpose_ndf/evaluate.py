@@ -16,6 +16,8 @@ for the two models' predictions (no checkpoints are loaded): a check of the fram
 physics, whose figures are the ceiling a model can reach.
 ``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
 picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.
+With ``settings["grasp_twins"]`` the predicted hand pose or its twin turned 180° about the approach axis is
+grasped, whichever the arm reaches better (:func:`taxpose_ndf.execute.choose_grasp_twin`; recorded per trial).
 Each trial records ``start_tilt_deg``, the angle between the object's own up axis and world +z at the start;
 the summary gives success by 30° start-tilt bins (``by_start_tilt``).
 Sensor realism: ``settings["depth_noise"]`` (the fields of :class:`taxpose_cli.sensor.DepthNoise`) corrupts every
@@ -200,6 +202,12 @@ def run_trial(index: int) -> dict:
     T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
     oracle = oracle_poses(rec, T_obj, H0) if s.get("oracle") else None
     T_g = oracle[0] if oracle else (_predict(_state["grasp"], gripper, obj) if usable else None)
+    T_p = oracle[1] if oracle else (_predict(_state["place"], obj, anchor) if usable else None)
+    if T_g is not None and s.get("grasp_twins"):
+        from taxpose_ndf.execute import choose_grasp_twin
+
+        H, rec["grasp_twin"] = choose_grasp_twin(scene.robot, T_g @ H0, T_p, scene.anchor)
+        T_g = H @ np.linalg.inv(H0)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}
     else:
@@ -208,7 +216,6 @@ def run_trial(index: int) -> dict:
         scene.p.removeConstraint(hold, physicsClientId=scene.cid)
     executed = s.get("executed", False)
     saved = scene.p.saveState(physicsClientId=scene.cid) if executed and grasp["grasp"] else None
-    T_p = oracle[1] if oracle else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_p is None:
         place = {"place": False, "strict": False, "penetration": 0.0, "touched": False}
         kind = "misses"

@@ -166,6 +166,59 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
                      retreat, checker.checks, goal_depth, deepest, length, checker)
 
 
+# -- grasp choice with the arm in mind ------------------------------------------------------------------------
+HAND_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])  # the hand turned 180° about its approach axis: the same grasp
+TWIN_POSES = ("pre_grasp", "grasp", "lift", "pre_place", "place")
+TIE_RAD = 0.05  # margins closer than this are a tie
+
+
+def twin_poses(H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str) -> dict[str, np.ndarray]:
+    """The hand poses (4, 4) a grasp commits the arm to: pre-grasp (PRE_GRASP back along the approach), the
+    grasp, the lift (LIFT up), and, given the place motion ``T_place`` of the object (world, the model's
+    prediction), the place (the hand moved with the object, as if it did not shift in the fingers) and the
+    first pre-place pose (PREPLACE[anchor][0] back along RETREAT[anchor])."""
+    from taxpose_ndf.checks import LIFT, PRE_GRASP
+
+    pre, lift = H_grasp.copy(), H_grasp.copy()
+    pre[:3, 3] -= PRE_GRASP * H_grasp[:3, 2]
+    lift[2, 3] += LIFT
+    poses = {"pre_grasp": pre, "grasp": H_grasp, "lift": lift}
+    if T_place is not None:
+        goal = T_place @ H_grasp
+        poses.update(pre_place=_translation(PREPLACE[anchor][0] * RETREAT[anchor]) @ goal, place=goal)
+    return poses
+
+
+def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str,
+                      reach: float = 1e-3) -> tuple[np.ndarray, dict]:
+    """Of the predicted hand pose and its twin turned 180° about the approach axis (the Panda hand is
+    symmetric under it), the one whose poses (:func:`twin_poses`) the arm reaches: most poses with an IK
+    solution within ``reach`` (m + 0.1 rad) inside the joint limits first, then the largest joint-limit margin
+    (rad, the least over the poses and joints). Ties (margins within TIE_RAD) keep the prediction. Kinematic: the arm is put back.
+    Returns (the chosen hand pose, a record for results.json)."""
+    from taxpose_ndf.robot import LOWER, UPPER
+
+    saved = robot.save_state()
+    lo, hi = np.array(LOWER), np.array(UPPER)
+    record = {"twins": []}
+    best, best_key = 0, None
+    for i, H in enumerate((H_grasp, H_grasp @ HAND_FLIP)):
+        reached, margin = {}, np.inf
+        for name, P in twin_poses(H, T_place, anchor).items():
+            q, err = robot.ik(P)
+            reached[name] = bool(err <= reach)
+            if reached[name]:
+                margin = min(margin, float(np.min(np.minimum(q - lo, hi - q))))
+        key = (sum(reached.values()), margin if np.isfinite(margin) else -1.0)
+        record["twins"].append({"reached": reached, "margin_rad": key[1]})
+        if best_key is None or key[0] > best_key[0] or (key[0] == best_key[0] and key[1] > best_key[1] + TIE_RAD):
+            best, best_key = i, key
+    robot.restore_state(saved)
+    robot.hold_still()
+    record["chosen"] = best
+    return (H_grasp if best == 0 else H_grasp @ HAND_FLIP), record
+
+
 # -- execution ----------------------------------------------------------------------------------------------
 @dataclass
 class ArmMotion:
