@@ -132,6 +132,8 @@ def evaluate(
                                     "benchmark) or val (for choosing recipes, step counts and checkpoints; never "
                                     "test)."),
     seed: int = typer.Option(0, "--seed", help="Seed; trial i is the same for the same seed."),
+    model_seed: Optional[int] = typer.Option(None, "--model-seed", help="Seed of the models' farthest-point "
+                                             "sampling, for the same trials with other subsets [--seed]."),
     grasp_model: Optional[Path] = typer.Option(None, "--grasp-model", help="[data/models/ndf_<object>_grasp.pt]"),
     place_model: Optional[Path] = typer.Option(None, "--place-model", help="[data/models/ndf_<object>_place.pt]"),
     out: str = typer.Option("results.json", "-o", "--out", help="Results JSON, or - for stdout."),
@@ -218,6 +220,8 @@ def evaluate(
     if noise.active:  # absent when off, as ensemble
         settings["depth_noise"] = {"sigma": noise.sigma, "dropout": noise.dropout, "flying": noise.flying,
                                    "edge": noise.edge}
+    if model_seed is not None:  # absent: the trials' seed, as before the option
+        settings["model_seed"] = model_seed
     if grasp_twins:
         settings["grasp_twins"] = True
     if unsegmented:

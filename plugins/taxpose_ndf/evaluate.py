@@ -85,9 +85,14 @@ def _init(settings: dict) -> None:
     if not settings.get("oracle"):
         k = settings.get("ensemble", 1)
         _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
-                                           settings["precision"], settings["seed"], k),
+                                           settings["precision"], model_seed(settings), k),
                       place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
-                                           settings["precision"], settings["seed"], k))
+                                           settings["precision"], model_seed(settings), k))
+
+
+def model_seed(settings: dict) -> int:
+    """The seed of the models' farthest-point sampling: ``settings["model_seed"]``, else the trials' seed."""
+    return int(settings.get("model_seed", settings["seed"]))
 
 
 def _predict(pred, action: np.ndarray, anchor: np.ndarray) -> np.ndarray | None:
