@@ -285,6 +285,12 @@ def segment_scene(points: np.ndarray, settings: SegmentSettings = SegmentSetting
     return Segmentation(labels, is_action, is_anchor, _jsonable(report))
 
 
+def statistical_inliers(points: np.ndarray, neighbours: int = 20, std: float = 3.0) -> np.ndarray:
+    """(K,) bool: the points that statistical outlier removal keeps (step 3 of the module doc, on its own)."""
+    return ~_statistical_outliers(np.asarray(points, dtype=np.float64),
+                                  SegmentSettings(outlier_neighbours=neighbours, outlier_std=std))
+
+
 def precision_recall(predicted: np.ndarray, truth: np.ndarray) -> dict:
     """Point precision and recall of a boolean mask against the true one (both (K,) bool)."""
     tp = int((predicted & truth).sum())

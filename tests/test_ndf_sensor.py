@@ -85,3 +85,18 @@ def test_bad_noise_settings_are_refused(models, args, message):
                                    str(models["ndf.mug_grasp"]), "--place-model", str(models["ndf.mug_place"]),
                                    "-o", "-", *args])
     assert res.exit_code == 2 and message in res.stderr, res.output
+
+
+def test_the_gripper_cloud_is_cleaned_by_the_hands_known_pose():
+    import numpy as np
+
+    from conftest import box_surface
+
+    rng = np.random.default_rng(0)
+    H = np.eye(4)
+    H[:3, 3] = [0.3, 0.3, 1.4]
+    hand = box_surface(3000, [0.2, 0.06, 0.1], rng) + H[:3, 3] + [0, 0, E.GRIPPER_CENTRE]
+    flying = H[:3, 3] + rng.uniform(0.3, 3.0, (200, 1)) * [0, 0, -1.0]  # streaks from the hand's edge downward
+    kept = E.gripper_from_kinematics(np.r_[hand, flying], H)
+    assert len(kept) > 0.97 * len(hand)
+    assert np.linalg.norm(kept - (H[:3, 3] + [0, 0, E.GRIPPER_CENTRE]), axis=1).max() <= E.GRIPPER_RADIUS

@@ -140,7 +140,8 @@ def capture(scene, settings: dict, index: int, attempt: int) -> dict:
 def segment_trial(clouds: dict, category: str, where: str):
     """Split the scene the cameras saw (``capture(full=True)``) by the task's fixed rule: the table's box
     above its top, the table plane removed, the object the cluster nearest the middle of the start region
-    (5 cm above the table), the anchor everything else. Returns (object points, anchor points, record)."""
+    (5 cm above the table), the anchor everything else. Returns (object points, anchor points, record).
+    The gripper's cloud is the robot's mask, cleaned (:func:`gripper_from_kinematics`)."""
     from taxpose_cli.segmentation import Selection, SegmentSettings, precision_recall, segment_scene
     from taxpose_ndf.checks import START
     from taxpose_ndf.scene import SCENE_LABELS, TABLE_TOP, TABLE_X, TABLE_Y
@@ -154,6 +155,20 @@ def segment_trial(clouds: dict, category: str, where: str):
               "anchor": precision_recall(seg.anchor, labels == SCENE_LABELS["anchor"]),
               "clusters": len(seg.report["clusters"])}
     return clouds["scene"][seg.action], clouds["scene"][seg.anchor], record
+
+
+GRIPPER_RADIUS, GRIPPER_CENTRE = 0.15, 0.06  # m: a ball around the hand, GRIPPER_CENTRE along its approach axis
+
+
+def gripper_from_kinematics(points: np.ndarray, H_hand: np.ndarray) -> np.ndarray:
+    """The gripper's cloud as a real system takes it from the robot's mask without the simulator's help: the
+    masked points within GRIPPER_RADIUS of the hand (its pose known from the kinematics), then statistical
+    outlier removal, which drops the flying pixels that the mask's edge carries into the air."""
+    from taxpose_cli.segmentation import statistical_inliers
+
+    centre = H_hand[:3, 3] + GRIPPER_CENTRE * H_hand[:3, 2]
+    near = points[np.linalg.norm(points - centre, axis=1) <= GRIPPER_RADIUS]
+    return near[statistical_inliers(near)] if len(near) > 20 else near
 
 
 def draw_trial(index: int):
@@ -201,7 +216,8 @@ def run_trial(index: int) -> dict:
             rec["segmentation"]["error"] = "a cluster with fewer than 3 points"
             usable = False
         if usable:
-            clouds = {**clouds, "object": seen_obj, "anchor": seen_anchor}
+            clouds = {**clouds, "object": seen_obj, "anchor": seen_anchor,
+                      "gripper": gripper_from_kinematics(clouds["gripper"], scene.robot.hand_pose())}
     obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) if usable or k == "gripper" else None
                             for k in ("object", "anchor", "gripper"))
     T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
