@@ -118,12 +118,17 @@ class GraspResult:
         return asdict(self)
 
 
+def pre_grasp_pose(T_hand: np.ndarray) -> np.ndarray:
+    """The hand PRE_GRASP back along its approach axis from ``T_hand``, where the approach starts."""
+    T_pre = T_hand.copy()
+    T_pre[:3, 3] -= PRE_GRASP * T_hand[:3, 2]
+    return T_pre
+
+
 def run_grasp(scene, T_hand: np.ndarray, constraint: int | None = None) -> GraspResult:
     """Pre-grasp, approach, close, check (the sequence of ``scene.protocol``, module doc); then lift."""
     robot, p = scene.robot, scene.p
-    T_pre = T_hand.copy()
-    T_pre[:3, 3] -= PRE_GRASP * T_hand[:3, 2]
-    err = robot.teleport(T_pre)
+    err = robot.teleport(pre_grasp_pose(T_hand))
     if scene.protocol == "taxpose-v0-easy":
         robot.move_to(T_hand, APPROACH_STEPS, scene)
         robot.close(scene)

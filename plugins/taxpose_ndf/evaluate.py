@@ -100,10 +100,16 @@ def _predict(pred, action: np.ndarray, anchor: np.ndarray) -> np.ndarray | None:
     return T if np.isfinite(T).all() else None
 
 
+def stream_sequence(seed: int, index: int, attempt: int, stream: int) -> np.random.SeedSequence:
+    """The seed sequence of one more random stream of trial ``index`` (draw ``attempt``), independent of the
+    trial's own rng (``default_rng([seed, index, attempt])``)."""
+    return np.random.SeedSequence([seed, index, attempt, stream])
+
+
 def trial_seed(rec: dict, stream: int) -> int:
-    """A seed (< 2**31) for one more random stream of the trial ``rec``, independent of the trial's rng."""
-    words = [_state["settings"]["seed"], rec["trial"], rec["attempts"] - 1, stream]
-    return int(np.random.SeedSequence(words).generate_state(1)[0] & 0x7FFFFFFF)
+    """A seed (< 2**31) for one more random stream of the trial ``rec`` (:func:`stream_sequence`)."""
+    words = stream_sequence(_state["settings"]["seed"], rec["trial"], rec["attempts"] - 1, stream)
+    return int(words.generate_state(1)[0] & 0x7FFFFFFF)
 
 
 def oracle_poses(rec: dict, T_obj: np.ndarray, H0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,10 +136,8 @@ def capture(scene, settings: dict, index: int, attempt: int) -> dict:
     """The cameras' clouds of trial ``index`` (draw ``attempt``), with the depth noise of the settings, drawn from
     the trial's NOISE_STREAM (the trial's own rng is not touched), and the whole scene when unsegmented."""
     noise = depth_noise(settings)
-    rng = None
-    if noise is not None:
-        words = [settings["seed"], index, attempt, NOISE_STREAM]
-        rng = np.random.default_rng(np.random.SeedSequence(words))
+    rng = None if noise is None else np.random.default_rng(stream_sequence(settings["seed"], index, attempt,
+                                                                           NOISE_STREAM))
     return scene.capture(noise, rng, full=bool(settings.get("unsegmented") or settings.get("save_scenes")))
 
 

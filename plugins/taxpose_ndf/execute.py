@@ -177,12 +177,11 @@ def twin_poses(H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str) -> 
     grasp, the lift (LIFT up), and, given the place motion ``T_place`` of the object (world, the model's
     prediction), the place (the hand moved with the object, as if it did not shift in the fingers) and the
     first pre-place pose (PREPLACE[anchor][0] back along RETREAT[anchor])."""
-    from taxpose_ndf.checks import LIFT, PRE_GRASP
+    from taxpose_ndf.checks import LIFT, pre_grasp_pose
 
-    pre, lift = H_grasp.copy(), H_grasp.copy()
-    pre[:3, 3] -= PRE_GRASP * H_grasp[:3, 2]
+    lift = H_grasp.copy()
     lift[2, 3] += LIFT
-    poses = {"pre_grasp": pre, "grasp": H_grasp, "lift": lift}
+    poses = {"pre_grasp": pre_grasp_pose(H_grasp), "grasp": H_grasp, "lift": lift}
     if T_place is not None:
         goal = T_place @ H_grasp
         poses.update(pre_place=_translation(PREPLACE[anchor][0] * RETREAT[anchor]) @ goal, place=goal)
