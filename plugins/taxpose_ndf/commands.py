@@ -54,6 +54,11 @@ class Hold(str, Enum):
     friction = "friction"
 
 
+class ArmPlanning(str, Enum):
+    planned = "planned"
+    follow = "follow"
+
+
 class Protocol(str, Enum):
     ndf_original_v1 = "ndf-original-v1"
     taxpose_v0_easy = "taxpose-v0-easy"
@@ -152,6 +157,9 @@ def evaluate(
                                  "(as `taxpose predict --ensemble`)."),
     hold: Hold = typer.Option(Hold.constraint, "--hold", help="How the hand holds the object while carrying it: "
                               "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
+    arm: ArmPlanning = typer.Option(ArmPlanning.planned, "--arm", help="The executed place's arm motion: planned "
+                                    "(OMPL in the Panda's joint space, every link and the object collision-checked) "
+                                    "or follow (the hand follows the object's SE(3) path by IK, the arm unchecked)."),
     protocol: Protocol = typer.Option(Protocol.ndf_original_v1, "--protocol",
                                       help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
                                            "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
@@ -207,7 +215,8 @@ def evaluate(
                 "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
-                "device": device, "precision": precision, "executed": executed, "hold": hold, "protocol": protocol,
+                "device": device, "precision": precision, "executed": executed, "hold": hold, "arm": arm.value,
+                "protocol": protocol,
                 "model_info": info}
     if ensemble != 1:  # absent = 1: results.json of single predictions keep their settings as they were
         settings["ensemble"] = ensemble

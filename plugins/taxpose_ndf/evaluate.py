@@ -258,7 +258,8 @@ def run_trial(index: int) -> dict:
             resume_after_grasp(scene)
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM),
-                                    ExecuteSettings(hold=s.get("hold", "constraint"))).to_dict()
+                                    ExecuteSettings(hold=s.get("hold", "constraint"),
+                                                    arm=s.get("arm", "follow"))).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
         mp["seconds"] = time.perf_counter() - t1
@@ -365,6 +366,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
             executed={"attempted": len(tried), "hold": settings.get("hold", "constraint"),
+                      "arm": settings.get("arm", "follow"),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
         out["definitions"].update(

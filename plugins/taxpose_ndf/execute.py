@@ -50,8 +50,9 @@ from taxpose_cli.geometry import apply_transform, rotation_angle
 from taxpose_ndf.scene import PEG_DIR, TABLE_TOP
 
 PLAN_KINDS = ("start_in_collision", "goal_in_collision", "no_path")
-PHYSICS_KINDS = ("unreachable", "dropped", "falls", "misses")
-EXECUTED_KINDS = (*PLAN_KINDS, *PHYSICS_KINDS)
+ARM_KINDS = ("unreachable", "arm_collision", "arm_no_path")  # the arm's (arm="planned"; "follow": unreachable)
+PHYSICS_KINDS = ("dropped", "falls", "misses")
+EXECUTED_KINDS = (*PLAN_KINDS, *ARM_KINDS, *PHYSICS_KINDS)
 RETREAT = {"rack": PEG_DIR, "slab": np.array([0.0, 0.0, 1.0])}  # world directions from the goal to pre-place
 PREPLACE = {"rack": (0.12, 0.16, 0.20), "slab": (0.08, 0.12, 0.16)}  # metres tried in order (first free)
 EXTRA_SEEDS = 12  # random (fixed) IK seeds for the goal's configurations, beyond the robot's own (Robot.configurations)
@@ -79,10 +80,15 @@ class ExecuteSettings:
     retreat: float = 0.10  # hand back along its approach axis after the release (m) ...
     retreat_steps: int = 120  # ... in this many steps
     wait_steps: int = 960  # 4 s, the protocol's wait
+    arm: str = "planned"  # planned (joint space, every link checked: plan_arm) or follow (the hand follows the
+    # object's SE(3) path by IK, the arm unchecked: arm_motion, the earlier pipeline)
+    joint_speed: float = 0.5  # rad/s of the fastest joint along a planned carry
 
     def __post_init__(self):
         if self.hold not in ("friction", "constraint"):
             raise ValueError(f"hold must be friction or constraint, got {self.hold!r}")
+        if self.arm not in ("planned", "follow"):
+            raise ValueError(f"arm must be planned or follow, got {self.arm!r}")
         if not (self.voxel > 0 and self.tolerance >= 0 and self.max_checks >= 1):
             raise ValueError(f"bad settings: voxel {self.voxel}, tolerance {self.tolerance}, "
                              f"max_checks {self.max_checks}")
@@ -114,13 +120,15 @@ def _translation(v) -> np.ndarray:
 
 
 def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: np.ndarray, anchor: str,
-               seed: int, settings: ExecuteSettings | None = None) -> PlacePlan:
+               seed: int, settings: ExecuteSettings | None = None, search: bool = True) -> PlacePlan:
     """Plan the held object (its dense cloud (K, 3) where it is held, world) to ``goal_T_held`` (4, 4: the
     motion that takes it to the goal), past the anchor's cloud (M, 3) and above the table.
 
     The planner (``taxpose_cli.planning.planner.plan_path``) goes to the first collision-free pre-place pose
     (the goal moved by PREPLACE[anchor] along RETREAT[anchor]); a straight final approach at the planner's
-    step size joins it to the goal, each of its poses (goal included) checked with the tolerance.
+    step size joins it to the goal, each of its poses (goal included) checked with the tolerance. Without
+    ``search`` the object's own path to the pre-place pose is left to the arm's joint-space planner: the
+    poses are the start, the pre-place pose and the approach (the start checked as the planner would).
     """
     from taxpose_cli.planning.collision import CollisionChecker, table_height
     from taxpose_cli.planning.meshing import reconstruct
@@ -149,7 +157,19 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
     else:
         return PlacePlan("goal_in_collision", f"no free pre-place pose {PREPLACE[anchor]} m from the goal",
                          checks=checker.checks, goal_depth=goal_depth)
-    result = plan_path(checker, held_points, anchor_points, pre_T_held, plan)
+    if not search:
+        if checker.in_collision(np.eye(4)):
+            depth = checker.penetration_depth(np.eye(4))
+            return PlacePlan("start_in_collision", f"start pose penetrates by {depth * 1000:.1f} mm",
+                             checks=checker.checks, goal_depth=goal_depth, preplace=retreat)
+        from types import SimpleNamespace
+
+        moved = float(np.linalg.norm(pre_T_held[:3, :3] @ held_points.mean(axis=0) + pre_T_held[:3, 3]
+                                     - held_points.mean(axis=0)))
+        result = SimpleNamespace(status="success", poses=[np.eye(4), pre_T_held], path_length=moved,
+                                 message="the arm plans the carry")
+    else:
+        result = plan_path(checker, held_points, anchor_points, pre_T_held, plan)
     if result.status != "success":
         return PlacePlan(result.status, f"to the pre-place pose: {result.message}", checks=checker.checks,
                          goal_depth=goal_depth, preplace=retreat)
@@ -230,6 +250,8 @@ class ArmMotion:
     carry_hands: list = field(default_factory=list)  # the hand poses (4, 4) of ``carry`` (for the speeds)
     approach_hands: list = field(default_factory=list)
     checks: int = 0  # collision checks of the joint-space carry
+    why: str = ""  # with mode planned and not ok: unreachable, arm_collision or arm_no_path
+    arm_plan: dict = field(default_factory=dict)  # the joint planner's record (mode planned)
 
 
 def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -> ArmMotion:
@@ -280,6 +302,102 @@ def arm_motion(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings) -
     robot.restore_state(saved)
     robot.hold_still(gain=0.3)
     return best
+
+
+_GEOMETRY: dict = {}  # the planning client's Panda, one per process (its base where the scene's robot stands)
+ROBOT_BASE = (0.0, 0.0, 1.0)  # taxpose_ndf.robot.Robot's
+
+
+def arm_geometry():
+    """The :class:`taxpose_cli.planning.panda.PandaGeometry` of a Panda standing where the scene's does, in a
+    private PyBullet client of this process (made once)."""
+    if "geo" not in _GEOMETRY:
+        from taxpose_cli.planning.panda import PandaGeometry, panda_client
+
+        base = _translation(ROBOT_BASE)
+        _GEOMETRY["geo"] = PandaGeometry(panda_client(base))
+    return _GEOMETRY["geo"]
+
+
+def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, seed: int,
+             anchor_rec=None) -> ArmMotion:
+    """The arm's motion to the place, planned in joint space with every link checked (``arm="planned"``).
+
+    The goal's configurations (``Robot.configurations``) are each followed back along the final approach to
+    the pre-place pose (``Robot.follow``); one whose approach keeps every link off the anchor, the table
+    and the other links (:class:`taxpose_cli.planning.joint_planner.ArmChecker` without the object, which
+    the approach brings into contact) gives a pre-place configuration. The carry from the configuration
+    now to any of them is OMPL's (``plan_joints``), the object moved with the hand and checked as well.
+    Statuses: ``mode`` planned; ``ok`` False with ``why`` unreachable (no IK at the goal or along the
+    approach), arm_collision (every approach touches with a link) or arm_no_path (the joint planner
+    found none within its budget, or the arm starts in collision). Kinematic: the arm is put back."""
+    from taxpose_cli.planning.joint_planner import ArmChecker, JointPlanSettings, densify, plan_joints
+
+    geo = arm_geometry()
+    table_z = plan.checker.table_z
+    rec = anchor_rec if anchor_rec is not None else plan.checker.anchor
+    links_only = ArmChecker(geo, rec, table_z)
+    carrying = ArmChecker(geo, rec, table_z, plan.checker, H_held)
+    saved = robot.save_state()
+    q_now = robot.joints()
+    hands = [T @ H_held for T in plan.poses[1:]]
+    k = plan.approach_from  # hands[k - 1] is the pre-place pose, hands[k:] the approach to the goal
+    ends, goal_error = robot.configurations(hands[-1], q_now, EXTRA_SEEDS)
+    starts, approaches, collided = [], [], 0
+    for end in ends:
+        back, errors = robot.follow(hands[k - 1:-1][::-1], end, None, s.jump)  # goal -> pre-place
+        if max(errors) > s.reach:
+            continue
+        approach = back[:-1][::-1] + [end]  # the joint targets from the pre-place pose on
+        if any(links_only.in_collision(q) for q in densify([back[-1], *approach], JOINT_STEP)):
+            collided += 1
+            continue
+        starts.append(back[-1])
+        approaches.append(approach)
+    checks = links_only.checks
+    motion = ArmMotion(False, "planned", np.inf, goal_error, checks=checks)
+    if not starts:
+        motion.why = "arm_collision" if collided else "unreachable"
+    else:
+        path = plan_joints(carrying, q_now, starts, JointPlanSettings(s.planner, seed, s.max_checks,
+                                                                      s.simplify_checks, JOINT_STEP))
+        motion.checks += path.checks
+        motion.arm_plan = {"status": path.status, "message": path.message, "checks": path.checks,
+                           "search_checks": path.search_checks, "waypoints": len(path.qs),
+                           "joint_travel_rad": path.joint_travel}
+        if path.status != "success":
+            motion.why = "arm_no_path"
+        else:
+            carry = path.qs[1:]
+            approach = approaches[path.goal_index]
+            motion = ArmMotion(True, "planned", 0.0, goal_error, carry, approach,
+                               [_hand_at(robot, q) for q in carry], hands[k:], motion.checks, arm_plan=motion.arm_plan)
+    robot.restore_state(saved)
+    robot.hold_still(gain=0.3)
+    return motion
+
+
+def _hand_at(robot, q: np.ndarray) -> np.ndarray:
+    robot.set_joints(q, fingers=None)
+    return robot.hand_pose()
+
+
+def _drive_joints(scene, qs: list[np.ndarray], speed: float) -> int:
+    """Drive the arm along the straight joint-space segments through ``qs`` (position control, the target
+    moving along each segment step by step, the fastest joint at ``speed`` rad/s); returns the steps."""
+    from taxpose_ndf.robot import ARM
+
+    robot, p = scene.robot, scene.p
+    prev, steps = robot.joints(), 0
+    for q in qs:
+        n = max(2, math.ceil(240 * float(np.abs(q - prev).max()) / speed))
+        for i in range(1, n + 1):
+            target = prev + (q - prev) * (i / n)
+            p.setJointMotorControlArray(robot.body, ARM, p.POSITION_CONTROL, targetPositions=list(target),
+                                        forces=[240.0] * 7, positionGains=[0.3] * 7, physicsClientId=scene.cid)
+            scene.step(1)
+        steps, prev = steps + n, q
+    return steps
 
 
 def _drive(scene, qs: list[np.ndarray], hands: list[np.ndarray], speed: float, turn_speed: float) -> int:
@@ -333,8 +451,10 @@ class ExecutedPlace:
     ik_error: float | None  # the largest IK error of the arm's motion (m + 0.1 rad)
     goal_ik_error: float | None  # the least IK error found at the goal's hand pose (> 1 mm: out of reach)
     goal_error: float | None  # object pose at release vs the goal (m + 0.1 rad)
-    carry: str | None  # path (the hand followed the planned path), joints (a checked joint-space carry), none
-    carry_checks: int  # collision checks of a joint-space carry
+    carry: str | None  # planned (a joint-space plan), path (the hand followed the object's path), joints (a checked
+    # joint-space line), none
+    carry_checks: int  # collision checks of the arm's motion
+    arm_plan: dict  # the joint planner's record (arm="planned")
     steps: int  # simulation steps, carry to the end of the wait
     plan: dict  # PlacePlan.summary()
 
@@ -358,23 +478,23 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
     T_held, H_held = scene.object_pose(), robot.hand_pose()
     held_T_observed = T_held @ np.linalg.inv(T_observed)
     plan = plan_place(apply_transform(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
-                      scene.anchor, seed, s)
+                      scene.anchor, seed, s, search=s.arm == "follow")
 
     def result(kind, place=False, **kw):
         base = dict(strict=False, touched=False, held=True, slip=0.0, ik_error=None, goal_ik_error=None,
-                    goal_error=None, steps=0, carry=None, carry_checks=0)
+                    goal_error=None, steps=0, carry=None, carry_checks=0, arm_plan={})
         base.update(kw)
         return ExecutedPlace(place, kind, hold=s.hold, plan=plan.summary(), **base)
 
     if plan.status != "success":
         return result(plan.status)
     object_T_hand = np.linalg.inv(T_held) @ H_held
-    motion = arm_motion(robot, plan, H_held, s)
+    motion = plan_arm(robot, plan, H_held, s, seed) if s.arm == "planned" else arm_motion(robot, plan, H_held, s)
     arm = dict(ik_error=float(motion.ik_error) if np.isfinite(motion.ik_error) else None,
                goal_ik_error=motion.goal_ik_error, carry=motion.mode,
-               carry_checks=motion.checks)
+               carry_checks=motion.checks, arm_plan=motion.arm_plan)
     if not motion.ok:
-        return result("unreachable", **arm)
+        return result(motion.why or "unreachable", **arm)
     hold = None
     if s.hold == "constraint":
         pos, quat = p.getBasePositionAndOrientation(scene.object, physicsClientId=cid)
@@ -384,7 +504,10 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
         hold = p.createConstraint(robot.body, HAND, scene.object, -1, p.JOINT_FIXED, [0, 0, 0], rel_pos, [0, 0, 0],
                                   parentFrameOrientation=rel_quat, physicsClientId=cid)
         p.changeConstraint(hold, maxForce=200.0, physicsClientId=cid)
-    steps = _drive(scene, motion.carry, motion.carry_hands, s.carry_speed, s.turn_speed)
+    if s.arm == "planned":
+        steps = _drive_joints(scene, motion.carry, s.joint_speed)
+    else:
+        steps = _drive(scene, motion.carry, motion.carry_hands, s.carry_speed, s.turn_speed)
     scene.step(s.settle_steps)
     steps += _drive(scene, motion.approach, motion.approach_hands, s.approach_speed, s.turn_speed)
     scene.step(s.settle_steps)

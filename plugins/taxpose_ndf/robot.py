@@ -1,5 +1,6 @@
-"""The Franka Panda of pybullet_data, base fixed at (0, 0, 1): hand poses, IK (one pose, every configuration
-of a pose, a chain of poses followed continuously), approach, close, lift.
+"""The Franka Panda of pybullet_data in the NDF scene, base fixed at (0, 0, 1): its kinematics (IK for one pose,
+every configuration of a pose, a chain of poses followed continuously) are the core's
+(``taxpose_cli.planning.panda``); here are its motions: approach, close, lift.
 
 Hand poses are 4x4 world transforms of the ``panda_hand`` link frame (column vectors): its z axis is the
 approach direction, its y axis the direction the fingers open along; the grasp frame is 0.105 m beyond the
@@ -10,29 +11,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from taxpose_cli.geometry import matrix_of, pose, quat_of, rotation_angle
+from taxpose_cli.planning.panda import (ARM, FINGER_OPEN, FINGERS, GRASP_OFFSET, HAND, LOWER, REST, SEEDS,  # noqa: F401
+                                        UPPER, PandaKinematics, pose_error)
 
-ARM = tuple(range(7))
-HAND, FINGERS = 8, (9, 10)
-GRASP_OFFSET = 0.105  # grasp frame, along the hand's z axis
-FINGER_OPEN = 0.04
 CLOSE_FORCE, CLOSE_STEPS = 50.0, 192  # velocity control, 0.8 s
-LOWER = [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671]
-UPPER = [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671]
-REST = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
-SEEDS = [[0.0, 0.2, 0.0, -2.6, 0.0, 2.9, q7] for q7 in (-2.2, -0.8, 0.8, 2.2)] + [
-    [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, q7] for q7 in (-2.2, 2.2)]
 # The parked hand: pointing down, fingers along world x, above the scene's back-left corner, in view of
 # all four cameras (its cloud is the grasp task's action cloud at evaluation).
 PARK_HAND = np.array([[0.0, 1.0, 0.0, 0.35], [1.0, 0.0, 0.0, 0.32], [0.0, 0.0, -1.0, 1.36], [0, 0, 0, 1]])
 
 
-class Robot:
+class Robot(PandaKinematics):
+    """The Panda in the NDF scene: :class:`taxpose_cli.planning.panda.PandaKinematics` (IK, poses) with the
+    simulation's motions: motor targets follow every kinematic move, park, Cartesian moves, close."""
+
     GRIPPER_LINKS = (HAND, *FINGERS)
 
     def __init__(self, p, cid: int, urdf: str):
-        self.p, self.cid = p, cid
-        self.body = p.loadURDF(urdf, [0, 0, 1], useFixedBase=True, physicsClientId=cid)
+        super().__init__(p, cid, p.loadURDF(urdf, [0, 0, 1], useFixedBase=True, physicsClientId=cid))
         for f in FINGERS:
             # stiffer pads than the URDF's soft contact (30000 N/m), which lets the fingers sink into the object
             p.changeDynamics(self.body, f, lateralFriction=1.0, contactStiffness=1e6, contactDamping=1e3,
@@ -40,113 +35,15 @@ class Robot:
         self.park()
 
     # -- state ------------------------------------------------------------------------------------
-    def joints(self) -> np.ndarray:
-        return np.array([s[0] for s in self.p.getJointStates(self.body, ARM, physicsClientId=self.cid)])
-
     def set_joints(self, q, fingers: float | None = FINGER_OPEN) -> None:
+        """Put the arm (and fingers) at ``q`` kinematically, the motors' targets with them."""
+        super().set_joints(q, fingers)
         p = self.p
-        for j, v in zip(ARM, q):
-            p.resetJointState(self.body, j, v, 0.0, physicsClientId=self.cid)
         p.setJointMotorControlArray(self.body, ARM, p.POSITION_CONTROL, targetPositions=list(q),
                                     forces=[240.0] * 7, physicsClientId=self.cid)
         if fingers is not None:
-            for f in FINGERS:
-                p.resetJointState(self.body, f, fingers, 0.0, physicsClientId=self.cid)
             p.setJointMotorControlArray(self.body, FINGERS, p.POSITION_CONTROL, targetPositions=[fingers] * 2,
                                         forces=[CLOSE_FORCE] * 2, physicsClientId=self.cid)
-
-    def hand_pose(self) -> np.ndarray:
-        s = self.p.getLinkState(self.body, HAND, computeForwardKinematics=True, physicsClientId=self.cid)
-        return pose(matrix_of(s[5]), s[4])
-
-    # -- kinematics -------------------------------------------------------------------------------
-    def ik(self, T_hand: np.ndarray, iterations: int = 12, restarts: bool = True) -> tuple[np.ndarray, float]:
-        """Joint angles putting the hand at ``T_hand``, from the current state and, if that does not converge,
-        from a few fixed seeds; error = position metres + 0.1 × rotation radians. The state is left at the
-        best solution."""
-        best_q, best = self.ik_from(self.joints(), T_hand, iterations)
-        for seed in (SEEDS if restarts and best > 1e-3 else ()):
-            q, err = self.ik_from(np.array(seed), T_hand, iterations)
-            if err < best:
-                best_q, best = q, err
-            if best < 1e-4:
-                break
-        self.set_joints(best_q, fingers=None)
-        return best_q, best
-
-    def ik_from(self, q0: np.ndarray, T_hand: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
-        """Up to ``iterations`` rounds of PyBullet's IK (null space drawn to REST) from ``q0``: (q, error in
-        m + 0.1 rad). Kinematic: the arm is left at q."""
-        p, target, quat = self.p, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3])
-        self.set_joints(q0, fingers=None)
-        q, err = q0, np.inf
-        for _ in range(iterations):
-            sol = p.calculateInverseKinematics(self.body, HAND, target, quat, LOWER, UPPER,
-                                               [u - l for l, u in zip(LOWER, UPPER)], REST,
-                                               maxNumIterations=100, residualThreshold=1e-6,
-                                               physicsClientId=self.cid)
-            q = np.clip(np.array(sol[:7]), LOWER, UPPER)
-            self.set_joints(q, fingers=None)
-            err = pose_error(self.hand_pose(), T_hand)
-            if err < 1e-4:
-                break
-        return q, err
-
-    def solve(self, T_hand: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """IK for the hand at ``T_hand`` from ``q0`` (7,): a few iterations with the null space drawn to ``rest``
-        (7,), then plain ones (PyBullet's null-space solution is only a few mm accurate): (q, error in
-        m + 0.1 rad). Kinematic: the arm is left at q."""
-        p = self.p
-        q = np.asarray(q0, dtype=float)
-        if rest is not None:
-            # the null space needs lists over all 9 movable joints (arm + fingers), or PyBullet ignores them
-            lower, upper = [*LOWER, 0.0, 0.0], [*UPPER, FINGER_OPEN, FINGER_OPEN]
-            ranges = [u - lo for lo, u in zip(lower, upper)]
-            self.set_joints(q, fingers=None)
-            for _ in range(4):
-                sol = p.calculateInverseKinematics(self.body, HAND, T_hand[:3, 3].tolist(), quat_of(T_hand[:3, :3]),
-                                                   lower, upper, ranges, [*map(float, rest), 0.0, 0.0],
-                                                   maxNumIterations=100, residualThreshold=1e-6,
-                                                   physicsClientId=self.cid)
-                q = np.clip(np.array(sol[:7]), LOWER, UPPER)
-                self.set_joints(q, fingers=None)
-        q, err = self.ik_from(q, T_hand, 8)
-        return q, float(err)
-
-    def configurations(self, T_hand: np.ndarray, q_now: np.ndarray, extra_seeds: int = 12
-                       ) -> tuple[list[np.ndarray], float]:
-        """The distinct configurations (7,) found for the hand at ``T_hand`` from ``q_now``, the robot's
-        IK seeds and ``extra_seeds`` fixed random ones, nearest to ``q_now`` first (max joint difference); and
-        the least IK error found (m + 0.1 rad: over 1 mm, the pose is out of reach). Kinematic."""
-        extra = np.random.default_rng(0).uniform(LOWER, UPPER, (extra_seeds, 7))  # the same every call
-        ends, least = [], np.inf
-        for seed in [q_now, *map(np.array, SEEDS), *extra]:
-            q, err = self.solve(T_hand, seed)
-            least = min(least, err)
-            if err < 1e-3 and not any(np.abs(q - e).max() < 1e-2 for e in ends):
-                ends.append(q)
-        return sorted(ends, key=lambda e: float(np.abs(e - q_now).max())), float(least)
-
-    def follow(self, hands: list[np.ndarray], q_start: np.ndarray, end: np.ndarray | None, jump: float):
-        """Solve the hand poses one after the other from ``q_start``: each from the straight joint-space line
-        toward ``end`` (drawn to it) or, where that lands more than ``jump`` rad from the previous solution (or
-        with no ``end``), from the previous solution. (qs, errors); a jump counts as an error of 1. Kinematic."""
-        qs, errors, prev = [], [], q_start
-        for k, H in enumerate(hands):
-            q, err = None, np.inf
-            if end is not None:
-                line = q_start + (k + 1) / len(hands) * (end - q_start)
-                q, err = self.solve(H, line, line)
-            if q is None or np.abs(q - prev).max() > jump or err > 1e-3:
-                q2, err2 = self.solve(H, prev)
-                if q is None or err2 < err or np.abs(q - prev).max() > jump:
-                    q, err = q2, err2
-            if np.abs(q - prev).max() > jump:
-                err = max(err, 1.0)  # the arm would swing through the scene
-            qs.append(q)
-            errors.append(err)
-            prev = q
-        return qs, errors
 
     def teleport(self, T_hand: np.ndarray, fingers: float = FINGER_OPEN) -> float:
         """Put the arm (no physics) so the hand is at ``T_hand``; returns the IK error."""
@@ -216,7 +113,3 @@ class Robot:
         kw = {} if link is None else {"linkIndexB": link}
         return bool(self.p.getClosestPoints(self.body, body, margin, physicsClientId=self.cid, **kw))
 
-
-def pose_error(A: np.ndarray, B: np.ndarray) -> float:
-    """Position error (m) + 0.1 × rotation error (rad) between two poses."""
-    return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) + 0.1 * rotation_angle(A[:3, :3], B[:3, :3]))

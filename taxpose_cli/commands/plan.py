@@ -47,12 +47,27 @@ def plan(
     precision: Precision = precision_option("With --model or --task: auto (bf16 where fast), fp32 or bf16."),
     task: Optional[str] = typer.Option(None, "--task", help="With --model, refuse a model trained for another task; "
                                        "without --pose or --model, predict with the task's shipped model."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="Plan the arm that holds ACTION in its joint space: "
+                                        "panda (pybullet_data's Franka Panda), every link collision-checked."),
+    robot_base: str = typer.Option("0,0,0", "--robot-base", help="With --robot: X,Y,Z[,YAW_DEG] of the robot's base "
+                                   "in the clouds' frame (z up)."),
+    start_joints: Optional[str] = typer.Option(None, "--start-joints", help="With --robot: the 7 joint angles "
+                                               "(rad, comma-separated) at which the hand holds ACTION as observed."),
+    joint_step: float = typer.Option(0.02, "--joint-step", help="With --robot: the most any joint moves (rad) "
+                                     "between checked configurations."),
 ):
     """Plan a collision-free SE(3) path that moves ACTION from where it is to its goal relative to ANCHOR.
+
+    With --robot panda the hand holds ACTION rigidly at --start-joints, and the plan is the arm's: a joint
+    path (OMPL in the 7-D joint space) whose every configuration, and every one between them at
+    --joint-step, keeps every link off the anchor's mesh, the table and the other links, and the held
+    object off the anchor and the table. Exit 6: no IK solution puts the hand at the goal.
 
     Examples:
       taxpose plan mug.ply rack.ply --pose pose.json -o path.json
       taxpose plan mug.ply rack.ply -m runs/mug_place/model.pt -o - --render path.png
+      taxpose plan mug.ply rack.ply --pose pose.json --robot panda --robot-base 0,0,1 \\
+          --start-joints 0,-0.3,0,-2.2,0,2.0,0.785 -o path.json
     """
     import numpy as np
 
@@ -71,6 +86,9 @@ def plan(
                             ("--support-z", support_z, support_z is None or math.isfinite(support_z))):
         if not ok:
             raise TaxposeError(name, f"invalid value {value!r}")
+    arm = parse_robot(robot, robot_base, start_joints, joint_step) if robot is not None else None
+    if robot is None and start_joints is not None:
+        raise TaxposeError("--start-joints", "needs --robot")
     pts_a, pts_b = read_cloud(action), read_cloud(anchor)
     if pose is not None:
         T_goal, source = load_pose(pose), {"pose": str(pose)}
@@ -80,17 +98,124 @@ def plan(
         predictor = Predictor(model, device.value, precision.value, seed, task)
         T_goal = _orthonormal(np.asarray(predictor.single(action, anchor, goal, None, None)["transform"], dtype=np.float64))
         source = {"model": predictor.model_info, "device": str(predictor.device), "precision": predictor.precision}
-    record, result, _ = run_plan(pts_a, pts_b, T_goal, planner=planner, seed=seed, max_checks=max_checks,
+    if arm is not None:
+        record, result = run_arm_plan(pts_a, pts_b, T_goal, arm, planner=planner, seed=seed, max_checks=max_checks,
+                                      voxel=voxel, support_z=support_z, support=not no_support)
+    else:
+        record, result, _ = run_plan(pts_a, pts_b, T_goal, planner=planner, seed=seed, max_checks=max_checks,
                                      voxel=voxel, support_z=support_z, support=not no_support)
     record["inputs"] = {"action": str(action), "anchor": str(anchor), "action_points": len(pts_a),
                         "anchor_points": len(pts_b), **source}
     write_json(out, record)
     if render is not None:
-        render_path(render, pts_b, pts_a, T_goal, result.poses, title=f"{action.name} → {anchor.name}: {result.status}")
+        render_path(render, pts_b, pts_a, T_goal, [np.asarray(T) for T in record["poses"]], title=f"{action.name} → {anchor.name}: {result.status}")
     where = "" if out == "-" else f" ({out} written)"
     typer.echo(f"plan: {result.status}: {result.message}{where}", err=True)
-    if result.exit_code:
-        raise typer.Exit(result.exit_code)
+    if record["exit_code"]:
+        raise typer.Exit(record["exit_code"])
+
+
+ROBOTS = ("panda",)
+ARM_CONVENTION = ("each pose maps the action cloud's points, as observed, in the frame of the input files, to "
+                  "their place at a waypoint in the same frame (p' = R p + t; 4x4, row-major; poses[0] the "
+                  "identity, poses[-1] the goal reached by the hand, within IK's 1 mm); joints: the arm's waypoints (7 joint angles, rad, pybullet_data's franka_panda/panda.urdf "
+                  "joint order), each segment between them straight in joint space and collision-checked every "
+                  "joint_step_rad; hand_poses: the panda_hand link's 4x4 pose at each waypoint.")
+
+
+def parse_robot(robot: str, base: str, start: Optional[str], step: float) -> dict:
+    """The --robot options as {name, base (4, 4), start (7,), step}; TaxposeError naming the option."""
+    import numpy as np
+
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.planning.panda import LOWER, UPPER
+
+    if robot not in ROBOTS:
+        raise TaxposeError("--robot", f"unknown robot {robot!r}; available: {', '.join(ROBOTS)}")
+
+    def numbers(option: str, text: str, counts: tuple[int, ...]) -> list[float]:
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) not in counts or not all(math.isfinite(v) for v in values):
+            raise TaxposeError(option, f"expected {' or '.join(map(str, counts))} comma-separated numbers, got {text!r}")
+        return values
+
+    b = numbers("--robot-base", base, (3, 4))
+    T = np.eye(4)
+    yaw = math.radians(b[3]) if len(b) == 4 else 0.0
+    T[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = b[:3]
+    if start is None:
+        raise TaxposeError("--start-joints", "--robot needs the arm's joints at which the hand holds the action")
+    q = np.array(numbers("--start-joints", start, (7,)))
+    outside = [i + 1 for i in range(7) if not LOWER[i] - 1e-6 <= q[i] <= UPPER[i] + 1e-6]
+    if outside:
+        raise TaxposeError("--start-joints", f"joint(s) {outside} outside the Panda's limits")
+    if not (math.isfinite(step) and 0 < step <= 0.5):
+        raise TaxposeError("--joint-step", f"expected 0 < step <= 0.5 rad, got {step!r}")
+    return {"name": robot, "base": T, "start": q, "step": step}
+
+
+def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect", seed: int = 0,
+                 max_checks: int = 50_000, voxel: float = 0.005, support_z: float | None = None,
+                 support: bool = True, simplify_checks: int = 2_000):
+    """The arm's plan (``--robot``): the meshes and table of :func:`run_plan`, the robot at ``arm["base"]``
+    holding the action at ``arm["start"]``, its hand's goal the start hand moved by ``T_goal``:
+    (path.json record, JointPath)."""
+    import numpy as np
+
+    from taxpose_cli import __version__
+    from taxpose_cli.planning.collision import CollisionChecker, table_height
+    from taxpose_cli.planning.joint_planner import ARM_EXIT_CODES, ArmChecker, JointPlanSettings, plan_carry
+    from taxpose_cli.planning.meshing import reconstruct
+    from taxpose_cli.planning.panda import PandaGeometry, panda_client
+    from taxpose_cli.planning.planner import resolve_planner
+
+    planner = resolve_planner(planner)[0]
+    rec_a = reconstruct(pts_a, voxel, where="action cloud")
+    rec_b = reconstruct(pts_b, voxel, where="anchor cloud")
+    table_z = None
+    if support:
+        support_z = float(min(pts_a[:, 2].min(), pts_b[:, 2].min())) if support_z is None else float(support_z)
+        table_z = table_height([pts_a, pts_b], [rec_a, rec_b], support_z)
+    kin = panda_client(arm["base"])
+    try:
+        geo = PandaGeometry(kin)
+        kin.set_joints(arm["start"], fingers=None)
+        H_start = kin.hand_pose()
+        held = CollisionChecker(rec_b, rec_a, table_z)
+        checker = ArmChecker(geo, rec_b, table_z, held, H_start)
+        settings = JointPlanSettings(planner, seed, max_checks, simplify_checks, arm["step"])
+        H_goal = np.asarray(T_goal) @ H_start
+        path, least = plan_carry(checker, arm["start"], H_goal, settings)
+        hands = []
+        for q in path.qs:
+            kin.set_joints(q, fingers=None)
+            hands.append(kin.hand_pose())
+    finally:
+        kin.p.disconnect(kin.cid)
+    poses = [H @ np.linalg.inv(H_start) for H in hands]
+    if poses:
+        poses[0] = np.eye(4)
+    record = {
+        "status": path.status, "exit_code": ARM_EXIT_CODES[path.status], "message": path.message,
+        "planner": planner, "seed": seed, "checks": path.checks, "search_checks": path.search_checks,
+        "max_checks": max_checks, "simplify_checks": simplify_checks,
+        "robot": {"name": arm["name"], "urdf": "pybullet_data/franka_panda/panda.urdf",
+                  "base": arm["base"].tolist(), "start_joints": arm["start"].tolist(),
+                  "goal_hand_pose": H_goal.tolist(), "least_ik_error": least,
+                  "checked_links": list(geo.links), "self_collision_pairs": len(checker.self_pairs)},
+        "joint_step_rad": arm["step"], "joint_travel_rad": path.joint_travel, "num_waypoints": len(path.qs),
+        "joints": [np.asarray(q).tolist() for q in path.qs], "hand_poses": [H.tolist() for H in hands],
+        "poses": [T.tolist() for T in poses], "goal_transform": np.asarray(T_goal).tolist(),
+        "convention": ARM_CONVENTION,
+        "settings": {"voxel": voxel, "support_z": support_z if support else None, "table_z": table_z,
+                     "action_mesh_faces": len(rec_a.mesh.faces), "anchor_mesh_faces": len(rec_b.mesh.faces)},
+        "taxpose_version": __version__,
+    }
+    return record, path
 
 
 def load_pose(path: Path):
