@@ -65,3 +65,15 @@ def test_a_place_out_of_reach_counts_against_a_twin(robot):
     far[:3, 3] = [3.0, 0.0, 0.0]  # the place 3 m away: neither twin reaches it
     _, rec = choose_grasp_twin(robot, H, far, "rack")
     assert all(not t["reached"]["place"] and not t["reached"]["pre_place"] for t in rec["twins"])
+
+
+def test_with_the_arm_checked_a_pose_needs_a_collision_free_configuration(robot):
+    from taxpose_cli.planning.joint_planner import ArmChecker
+    from taxpose_ndf.execute import arm_geometry
+
+    H = _hand_at(robot, 1.5)
+    geo = arm_geometry()
+    _, free = choose_grasp_twin(robot, H, None, "rack", checker=ArmChecker(geo, None, 0.9))  # below the base
+    assert free["arm_checked"] and all(all(t["reached"].values()) for t in free["twins"])
+    _, blocked = choose_grasp_twin(robot, H, None, "rack", checker=ArmChecker(geo, None, 1.2))  # a table above the hand
+    assert not any(any(t["reached"].values()) for t in blocked["twins"]) and blocked["chosen"] == 0

@@ -75,13 +75,13 @@ def test_links_below_the_table_and_folded_onto_each_other_are_collisions(arm):
     low = ArmChecker(arm.geo, None, table_z=0.35)  # the table top above the hand's goal
     assert any("table" in c for c in low.collisions(arm.right))
     assert not ArmChecker(arm.geo, None, table_z=-0.001).collisions(arm.right)
-    folded = np.array([0.0, 0.0, 0.0, -3.0, 0.0, 0.2, 0.0])  # forearm folded back onto the upper arm
+    folded = np.array([0.81, -0.84, -2.72, -3.09, 1.86, 3.48, 0.63])  # the hand turned back into the shoulder
     arm.kin.set_joints(folded, fingers=None)
     p = arm.kin.p
     real = [(a, b) for a in range(-1, 11) for b in range(a + 2, 11)
             if p.getClosestPoints(arm.kin.body, arm.kin.body, 0.0, linkIndexA=a, linkIndexB=b, physicsClientId=arm.kin.cid)]
-    assert real, "PyBullet agrees the arm touches itself"
-    assert any(c.startswith("links") for c in low.collisions(folded))
+    assert (0, 8) in real, "PyBullet agrees: the hand (8) touches link 1 (0)"
+    assert "links 0-8" in low.collisions(folded)
 
 
 def test_no_ik_solution_is_unreachable(arm):

@@ -84,6 +84,17 @@ def test_oracle_mug_places_are_carried_there_and_hang():
     _check_counts(r)
 
 
+def test_the_planned_arm_carries_the_oracle_mug_with_every_link_checked():
+    """arm="planned" (the CLI's default): the carry is a joint-space plan whose every configuration keeps the
+    links off the reconstructed rack, the table and the shoulder; the mug still hangs."""
+    records, r = _run({**_settings(), "arm": "planned"}, [0])
+    mp = records[0]["executed"]
+    assert mp["kind"] == "success" and mp["carry"] == "planned", mp
+    assert mp["arm_plan"]["status"] == "success" and mp["arm_plan"]["checks"] > 0 and mp["carry_checks"] > 0
+    assert mp["plan"]["status"] == "success" and mp["goal_error"] < 0.01
+    assert r["executed"]["arm"] == "planned"
+
+
 def test_oracle_bowl_demo_target_is_executed():
     """The bowl's own demo target (upright on the slab, the hand above the rim) is in reach as it is."""
     records, r = _run(_settings("bowl"), [0])

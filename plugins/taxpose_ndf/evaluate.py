@@ -229,9 +229,10 @@ def run_trial(index: int) -> dict:
     T_g = oracle[0] if oracle else (_predict(_state["grasp"], gripper, obj) if usable else None)
     T_p = oracle[1] if oracle else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_g is not None and s.get("grasp_twins"):
-        from taxpose_ndf.execute import choose_grasp_twin
+        from taxpose_ndf.execute import choose_grasp_twin, twin_checker
 
-        H, rec["grasp_twin"] = choose_grasp_twin(scene.robot, T_g @ H0, T_p, scene.anchor)
+        H, rec["grasp_twin"] = choose_grasp_twin(scene.robot, T_g @ H0, T_p, scene.anchor,
+                                                 checker=twin_checker() if s.get("arm") == "planned" else None)
         T_g = H @ np.linalg.inv(H0)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}

@@ -13,7 +13,8 @@ Plan (:func:`plan_place`): meshes are reconstructed (``taxpose_cli.planning.mesh
 moved to where it is held, and of the anchor; the table top is the support plane. The goal touches the
 anchor by design (a mug's handle resting on the peg, a bowl 1 mm above the slab) and the reconstructions are
 about a slab's half-thickness (~4 mm) fatter than the surfaces, so, as in NDF's own executed place, the
-project's planner (OMPL RRTConnect + FCL, seeded, bounded by collision checks) plans to a *pre-place* pose
+carry (the arm's joint-space plan, or with ``arm="follow"`` the object's own SE(3) plan: OMPL RRTConnect +
+FCL, seeded, bounded by collision checks) goes to a *pre-place* pose
 backed off from the goal along a fixed retreat (rack: up the peg's axis, past its tip; slab: straight up),
 and a straight final approach joins it to the goal. The goal and the approach's poses may penetrate the
 reconstructed anchor or the table by at most ``tolerance`` (1 cm). Statuses are the planner's:
@@ -21,19 +22,23 @@ start_in_collision (the held object), goal_in_collision (the goal penetrates mor
 pre-place pose is free), no_path (no path within the check budget, or the final approach penetrates more
 than the tolerance).
 
-Arm (:func:`arm_motion`): the hand follows the path's hand poses by PyBullet IK, pose by pose and
-continuously; where no IK solution is continuous along it (turning a mug from upright to hanging takes
-100-180° of wrist roll and the Panda's wrist joints reach their limits), the carry to the pre-place pose is
-a straight joint-space move instead, each sample's object pose (forward kinematics) checked with the same
-collision checker; the final approach always follows the plan. The arm itself is not collision-checked.
-No continuous solution (or none at the goal: out of reach) is the kind ``unreachable``.
+Arm (:func:`plan_arm`, ``arm="planned"``, the default): the arm's motion is planned in its joint space
+(``taxpose_cli.planning.joint_planner``): the goal's IK configurations are followed back along the final
+approach to the pre-place pose, and one whose approach keeps every link off the reconstructed anchor, the
+table and the arm's own shoulder is the carry's goal; OMPL plans the carry from the configuration after
+the lift to it, every link and the object (moved with the hand) checked every 0.02 rad. Outcome kinds:
+unreachable (no IK at the goal or along the approach), arm_collision (every approach touches with a
+link), arm_no_path (no carry within the check budget, or the arm starts in collision). With
+``arm="follow"`` (the earlier pipeline, :func:`arm_motion`) the hand follows the object's SE(3) path by IK,
+or a straight joint-space line where no IK solution is continuous along it, and the arm itself is not
+collision-checked: the simulation then finds the arm's collisions with the table and the rack.
 
 Execute (:func:`run_executed_place`): joint position control, step-based speeds, the fingers closing with
 velocity control and force 50 throughout; with ``hold="constraint"`` (the default, as NDF does) a fixed
 hand-object constraint also holds the object while it is carried (friction alone lets it slip; ``hold =
 "friction"`` measures that). Then release (drop the constraint, open the fingers), move the hand 0.10 m back
 along its approach axis with the robot-object collisions off (as NDF does), turn them back on and simulate
-960 steps. Outcome kinds: success, the three planner statuses, unreachable, dropped (not in the fingers at
+960 steps. Outcome kinds: success, the three planner statuses, the arm's three, dropped (not in the fingers at
 the end of the carry), falls (touched the anchor after the release, then left it or touched the table or
 floor), misses (never touched it).
 """
@@ -209,25 +214,34 @@ def twin_poses(H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str) -> 
 
 
 def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str,
-                      reach: float = 1e-3) -> tuple[np.ndarray, dict]:
+                      reach: float = 1e-3, checker=None) -> tuple[np.ndarray, dict]:
     """Of the predicted hand pose and its twin turned 180° about the approach axis (the Panda hand is
     symmetric under it), the one whose poses (:func:`twin_poses`) the arm reaches: most poses with an IK
     solution within ``reach`` (m + 0.1 rad) inside the joint limits first, then the largest joint-limit margin
-    (rad, the least over the poses and joints). Ties (margins within TIE_RAD) keep the prediction. Kinematic: the arm is put back.
-    Returns (the chosen hand pose, a record for results.json)."""
+    (rad, the least over the poses and joints). Ties (margins within TIE_RAD) keep the prediction. With an
+    ``ArmChecker`` (``checker``: the table and the arm's own links, :func:`twin_checker`) a pose counts as
+    reached only by a configuration that keeps the arm off them (the first free one of
+    ``Robot.configurations``). Kinematic: the arm is put back. Returns (the chosen hand pose, a record for
+    results.json)."""
     from taxpose_ndf.robot import LOWER, UPPER
 
     saved = robot.save_state()
+    q_now = robot.joints()
     lo, hi = np.array(LOWER), np.array(UPPER)
-    record = {"twins": []}
+    record = {"twins": [], "arm_checked": checker is not None}
     best, best_key = 0, None
     for i, H in enumerate((H_grasp, H_grasp @ HAND_FLIP)):
         reached, margin = {}, np.inf
         for name, P in twin_poses(H, T_place, anchor).items():
-            q, err = robot.ik(P)
-            reached[name] = bool(err <= reach)
-            if reached[name]:
-                margin = min(margin, float(np.min(np.minimum(q - lo, hi - q))))
+            if checker is None:
+                q, err = robot.ik(P)
+                found = [q] if err <= reach else []
+            else:
+                robot.set_joints(q_now, fingers=None)
+                found = [q for q in robot.configurations(P, q_now, 4)[0] if not checker.in_collision(q)][:1]
+            reached[name] = bool(found)
+            if found:
+                margin = min(margin, float(np.min(np.minimum(found[0] - lo, hi - found[0]))))
         key = (sum(reached.values()), margin if np.isfinite(margin) else -1.0)
         record["twins"].append({"reached": reached, "margin_rad": key[1]})
         if best_key is None or key[0] > best_key[0] or (key[0] == best_key[0] and key[1] > best_key[1] + TIE_RAD):
@@ -236,6 +250,16 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     robot.hold_still()
     record["chosen"] = best
     return (H_grasp if best == 0 else H_grasp @ HAND_FLIP), record
+
+
+def twin_checker():
+    """The grasp chooser's ArmChecker: the scene's table top and the arm's own links (the anchor and the
+    object are not meshed yet when the grasp is chosen)."""
+    from taxpose_cli.planning.joint_planner import ArmChecker
+
+    if "twin" not in _GEOMETRY:
+        _GEOMETRY["twin"] = ArmChecker(arm_geometry(), None, TABLE_TOP)
+    return _GEOMETRY["twin"]
 
 
 # -- execution ----------------------------------------------------------------------------------------------

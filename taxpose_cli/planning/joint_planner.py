@@ -5,8 +5,10 @@ The state is the arm's 7 joint angles (radians) within the URDF's limits. A conf
 - no link but the base's touches the anchor's mesh (FCL, the links' convex hulls as PyBullet's physics
   has them, against the mesh reconstructed from the anchor's cloud);
 - no link reaches below the support plane ``z = table_z`` (the lowest hull vertex, exact);
-- no two links that are not neighbours in the chain touch (pairs that already touch in the robot's own
-  rest and seed configurations are its hulls' overlaps, not collisions, and are left out);
+- the hand's end (link 7, the hand, the fingers) does not touch the shoulder or the upper arm (links 1-4);
+  pairs that already touch in the robot's own rest and seed configurations are left out. Other pairs are
+  not checked: their convex hulls overlap where the meshes are apart (a folded elbow), and the
+  simulation's Panda, loaded without self-collision, passes through them too;
 - the carried object, moved rigidly with the hand, is free of the anchor and the table (the SE(3)
   planner's :class:`taxpose_cli.planning.collision.CollisionChecker`).
 The carried object is not checked against the arm's links: the fingers hold it.
@@ -78,7 +80,13 @@ class ArmChecker:
 
     @staticmethod
     def _pairs(links):
-        return [(a, b) for a, b in combinations(range(len(links)), 2) if abs(links[a] - links[b]) >= 2]
+        """Index pairs into ``links`` of the hand's end (link 7, the hand, the fingers) against the shoulder and
+        upper arm (links 1-4): where a Panda within its joint limits can hit itself. Other pairs of the
+        convex hulls overlap in configurations whose meshes are apart (links 4-6 in a folded elbow)."""
+        distal = {i for i, link in enumerate(links) if link >= 6}
+        proximal = {i for i, link in enumerate(links) if link <= 3}
+        return [(a, b) for a, b in combinations(range(len(links)), 2)
+                if (a in proximal and b in distal) or (b in proximal and a in distal)]
 
     def _touch(self, a: int, b: int) -> bool:
         import fcl
