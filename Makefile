@@ -147,7 +147,7 @@ results/pretrain_curves_%.png: runs/mug_%_pretrained/model.pt runs/mug_%_scratch
 # each is evaluated on 100 upright test trials, seed 0, teleported, with the shipped grasp model. `scratch` is
 # also Table 7's from-scratch run (python -m taxpose_cli.time_to_bar on it and on runs/mug_place).
 # The 16-dim row pretrains 16-dim embeddings (data/emb/<category>_16.pt).
-ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16 full_s1 noresid_s1
+ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16 full_s1 noresid_s1 mlp_s1
 ABL_SET_dot = --set model.correspondence=dot
 ABL_SET_noresid = --set model.residuals=false
 ABL_SET_uniform = --set model.weights=uniform
@@ -157,6 +157,7 @@ ABL_SET_emb16 = --set model.emb_dims=16
 # second seeds (issue 17: a surprising row gets one, and so does the full model it is compared with)
 ABL_SET_full_s1 = --set train.seed=1
 ABL_SET_noresid_s1 = $(ABL_SET_noresid) --set train.seed=1
+ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
 ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
 ABL_PRE_dot = $(call ABL_PRE,)
 ABL_PRE_noresid = $(call ABL_PRE,)
@@ -167,6 +168,7 @@ ABL_PRE_mlp = $(call ABL_PRE,)
 ABL_PRE_emb16 = $(call ABL_PRE,_16)
 ABL_PRE_full_s1 = $(call ABL_PRE,)
 ABL_PRE_noresid_s1 = $(call ABL_PRE,)
+ABL_PRE_mlp_s1 = $(call ABL_PRE,)
 ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
 reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) results/ablations/curves.png
 data/emb/%_16.pt:
