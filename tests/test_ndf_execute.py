@@ -71,7 +71,8 @@ def test_oracle_mug_places_are_carried_there_and_hang():
     records, r = _run(_settings(), [0, 2, 0])
     again = records.pop()
     r = E.summarize(records, {**_settings(), "trials": 2})
-    drop = lambda rec: {**rec, "seconds": 0, "executed": {**rec["executed"], "seconds": 0}}  # noqa: E731
+    drop = lambda rec: {**rec, "seconds": 0, "executed": {**rec["executed"], "seconds": 0,  # noqa: E731
+                                                          "arm_plan": {**rec["executed"]["arm_plan"], "planning_seconds": 0}}}
     assert drop(again) == drop(records[0])  # seeded and step-based: the same trial replays exactly
     for rec in records:
         mp = rec["executed"]
