@@ -46,6 +46,7 @@ floor), misses (never touched it).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -499,6 +500,7 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
 
     s = settings or ExecuteSettings()
     p, robot, cid = scene.p, scene.robot, scene.cid
+    t0 = time.perf_counter()
     T_held, H_held = scene.object_pose(), robot.hand_pose()
     held_T_observed = T_held @ np.linalg.inv(T_observed)
     plan = plan_place(apply_transform(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
@@ -514,6 +516,7 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
         return result(plan.status)
     object_T_hand = np.linalg.inv(T_held) @ H_held
     motion = plan_arm(robot, plan, H_held, s, seed) if s.arm == "planned" else arm_motion(robot, plan, H_held, s)
+    motion.arm_plan["planning_seconds"] = time.perf_counter() - t0  # meshes, checks, IK, OMPL: reported only
     arm = dict(ik_error=float(motion.ik_error) if np.isfinite(motion.ik_error) else None,
                goal_ik_error=motion.goal_ik_error, carry=motion.mode,
                carry_checks=motion.checks, arm_plan=motion.arm_plan)

@@ -60,7 +60,7 @@ def plan(
 
     With --robot panda the hand holds ACTION rigidly at --start-joints, and the plan is the arm's: a joint
     path (OMPL in the 7-D joint space) whose every configuration, and every one between them at
-    --joint-step, keeps every link off the anchor's mesh, the table and the other links, and the held
+    --joint-step, keeps every link off the anchor's mesh and the table, the hand off the shoulder, and the held
     object off the anchor and the table. Exit 6: no IK solution puts the hand at the goal.
 
     Examples:
