@@ -361,8 +361,8 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
     geo = arm_geometry()
     table_z = plan.checker.table_z
     rec = anchor_rec if anchor_rec is not None else plan.checker.anchor
-    links_only = ArmChecker(geo, rec, table_z)
     carrying = ArmChecker(geo, rec, table_z, plan.checker, H_held)
+    links_only = carrying.without_object()  # the approach brings the object into contact by design
     saved = robot.save_state()
     q_now = robot.joints()
     hands = [T @ H_held for T in plan.poses[1:]]

@@ -124,6 +124,14 @@ class ArmChecker:
             found.append("object")
         return found
 
+    def without_object(self) -> "ArmChecker":
+        """The same checks less the carried object's (sharing the meshes and link pairs; its own count)."""
+        import copy
+
+        other = copy.copy(self)
+        other.held, other.checks = None, 0
+        return other
+
     def object_motion(self) -> np.ndarray:
         """The motion (4, 4) of the carried object from where ``held`` has it to the hand's pose now."""
         return self.geo.kin.hand_pose() @ self.H_held_inv
