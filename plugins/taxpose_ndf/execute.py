@@ -272,7 +272,7 @@ class ArmMotion:
     goal_ik_error: float  # the least IK error found for the goal's hand pose (out of reach if > 1 mm)
     carry: list = field(default_factory=list)  # joint targets (7,) to the pre-place pose
     approach: list = field(default_factory=list)  # joint targets along the final approach
-    carry_hands: list = field(default_factory=list)  # the hand poses (4, 4) of ``carry`` (for the speeds)
+    carry_hands: list = field(default_factory=list)  # the hand poses (4, 4) of ``carry`` (arm="follow": for the speeds)
     approach_hands: list = field(default_factory=list)
     checks: int = 0  # collision checks of the joint-space carry
     why: str = ""  # with mode planned and not ok: unreachable, arm_collision or arm_no_path
@@ -344,13 +344,12 @@ def arm_geometry():
     return _GEOMETRY["geo"]
 
 
-def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, seed: int,
-             anchor_rec=None) -> ArmMotion:
+def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, seed: int) -> ArmMotion:
     """The arm's motion to the place, planned in joint space with every link checked (``arm="planned"``).
 
     The goal's configurations (``Robot.configurations``) are each followed back along the final approach to
     the pre-place pose (``Robot.follow``); one whose approach keeps every link off the anchor, the table
-    and the other links (:class:`taxpose_cli.planning.joint_planner.ArmChecker` without the object, which
+    and the arm's shoulder (:class:`taxpose_cli.planning.joint_planner.ArmChecker` without the object, which
     the approach brings into contact) gives a pre-place configuration. The carry from the configuration
     now to any of them is OMPL's (``plan_joints``), the object moved with the hand and checked as well.
     Statuses: ``mode`` planned; ``ok`` False with ``why`` unreachable (no IK at the goal or along the
@@ -360,8 +359,7 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
 
     geo = arm_geometry()
     table_z = plan.checker.table_z
-    rec = anchor_rec if anchor_rec is not None else plan.checker.anchor
-    carrying = ArmChecker(geo, rec, table_z, plan.checker, H_held)
+    carrying = ArmChecker(geo, plan.checker.anchor, table_z, plan.checker, H_held)
     links_only = carrying.without_object()  # the approach brings the object into contact by design
     saved = robot.save_state()
     q_now = robot.joints()
@@ -395,16 +393,11 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
         else:
             carry = path.qs[1:]
             approach = approaches[path.goal_index]
-            motion = ArmMotion(True, "planned", 0.0, goal_error, carry, approach,
-                               [_hand_at(robot, q) for q in carry], hands[k:], motion.checks, arm_plan=motion.arm_plan)
+            motion = ArmMotion(True, "planned", 0.0, goal_error, carry, approach, [], hands[k:], motion.checks,
+                               arm_plan=motion.arm_plan)  # carry_hands: unused, the carry is driven in joints
     robot.restore_state(saved)
     robot.hold_still(gain=0.3)
     return motion
-
-
-def _hand_at(robot, q: np.ndarray) -> np.ndarray:
-    robot.set_joints(q, fingers=None)
-    return robot.hand_pose()
 
 
 def _drive_joints(scene, qs: list[np.ndarray], speed: float) -> int:
