@@ -59,11 +59,19 @@ def _errors(record: dict, prefix: str) -> dict:
 
 
 def _lookup(data, key: str, where: Path):
-    value = data
-    for part in key.split("."):
-        if not isinstance(value, dict) or part not in value:
+    """The number at a dotted key; a part may itself hold dots (``place_at.0.02``: the key ``0.02``)."""
+    value, rest = data, key
+    while rest:
+        if not isinstance(value, dict):
             raise TaxposeError(where, f"no {key!r} in the evaluation's JSON")
-        value = value[part]
+        parts = rest.split(".")
+        for n in range(len(parts), 0, -1):  # the longest part that the dict has
+            part = ".".join(parts[:n])
+            if part in value:
+                value, rest = value[part], ".".join(parts[n:])
+                break
+        else:
+            raise TaxposeError(where, f"no {key!r} in the evaluation's JSON")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TaxposeError(where, f"{key!r} is {value!r}, not a number")
     return float(value)

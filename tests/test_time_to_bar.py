@@ -115,3 +115,17 @@ def test_eval_cmd_with_a_validation_prefilter_and_failures(run, tmp_path, capsys
     assert "exited 3 on step_000002.pt" in capsys.readouterr().err
     assert time_to_bar.main([str(run), "--eval-cmd", "true"]) == 2
     assert "must name the checkpoint" in capsys.readouterr().err
+
+
+def test_success_keys_whose_parts_hold_dots(tmp_path):
+    # the NDF evaluation's Place@2 cm is place_at["0.02"]: the key is found whole, not split at its dot
+    from taxpose_cli.time_to_bar import _lookup
+    from taxpose_cli.errors import TaxposeError
+
+    data = {"place_at": {"0.01": 0.5, "0.02": 0.9}, "summary": {"place": 1.0}}
+    assert _lookup(data, "place_at.0.02", tmp_path) == 0.9
+    assert _lookup(data, "place_at.0.01", tmp_path) == 0.5
+    assert _lookup(data, "summary.place", tmp_path) == 1.0
+    for bad in ("place_at.0.03", "place_at", "summary.place.x"):
+        with pytest.raises(TaxposeError):
+            _lookup(data, bad, tmp_path)
