@@ -186,31 +186,68 @@ results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model
 	-o $@ --json results/ablations/curves.json
 
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,
-# 280 test pairs on the unseen ones; TAX-Pose GC at the budget settings below (batch 8, 1024 anchor points
-# instead of 16 and 1800); a TAX-Pose model per goal on 250 pairs of its goal (PN_GOAL_STEPS); the Goal
-# Flow baseline on the goal-conditioned pairs; E_R / E_t per category and goal in Table 9's averaging.
+# 100 validation pairs on the seen instances (another seed: no test instance), 280 test pairs on the unseen
+# ones (whose furniture designs no seen instance has); the reference's one random camera per sample and a goal
+# site drawn per demo (the generator's defaults). TAX-Pose GC at the budget settings below (batch 8, 1024
+# anchor points instead of 16 and 1800), validated every 100 steps and stopped when PN_PATIENCE validations
+# in a row bring no better one (model.pt: the best), at most PN_MAX_STEPS; its int8 copy is the shipped
+# data/models/partnet_gc.pt. A TAX-Pose model per goal on 250 pairs of its goal, the Goal Flow baseline on
+# the goal-conditioned pairs, stopped the same way; E_R / E_t per category and goal in Table 9's averaging.
 PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 \
-	--set train.checkpoint_every=100 --set train.val_every=500 --set train.val_samples=16
+	--set train.checkpoint_every=100 --set train.val_every=100 --set train.val_samples=16
+PN_PATIENCE ?= 5
+PN_MAX_STEPS ?= 3000
+PN_STOP = --patience $(PN_PATIENCE) --set train.steps=$(PN_MAX_STEPS)
 PN_GOALS = in on left right
-PN_GOAL_STEPS ?= 500
-GF_STEPS ?= 600
-reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json
+PN_BASELINES = e2e_bc e2e_dagger traj_flow
+reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
+	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json)
 data/partnet/all.h5:
-	taxpose data generate partnet --goal all -n 1000 --seed 0 -o $@
+	taxpose data generate partnet --goal all -n 1000 --seed 0 --workers 2 -o $@
+data/partnet/all_val.h5:
+	taxpose data generate partnet --goal all -n 100 --seed 2 --workers 2 -o $@
 data/partnet/all_test.h5:
-	taxpose data generate partnet --goal all -n 280 --split test --seed 1 -o $@
+	taxpose data generate partnet --goal all -n 280 --split test --seed 1 --workers 2 -o $@
+data/partnet/goal_%_val.h5:
+	taxpose data generate partnet --goal $* -n 40 --seed 2 --workers 2 -o $@
 data/partnet/goal_%.h5:
-	taxpose data generate partnet --goal $* -n 250 --seed 0 -o $@
-runs/partnet_gc/model.pt: data/partnet/all.h5
-	taxpose train $< -o runs/partnet_gc $(PN_SET) --set train.steps=1500 $(call resume,runs/partnet_gc)
-runs/partnet_%/model.pt: data/partnet/goal_%.h5
-	taxpose train $< -o runs/partnet_$* $(PN_SET) --set train.steps=$(PN_GOAL_STEPS) $(call resume,runs/partnet_$*)
-runs/partnet_goal_flow/model.pt: data/partnet/all.h5
-	taxpose train $< -o runs/partnet_goal_flow $(PN_SET) --method goal-flow \
-	--set train.steps=$(GF_STEPS) $(call resume,runs/partnet_goal_flow)
-# --seed 1: the downsampling seed the results in results/ were measured with (eval partnet's default then; now 0)
-PN_EVAL = --data data/partnet/all_test.h5 --seed 1
-results/partnet_gc.json: runs/partnet_gc/model.pt data/partnet/all_test.h5
+	taxpose data generate partnet --goal $* -n 250 --seed 0 --workers 2 -o $@
+runs/partnet_gc/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
+	taxpose train $< --val data/partnet/all_val.h5 -o runs/partnet_gc $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_gc)
+runs/partnet_%/model.pt: data/partnet/goal_%.h5 data/partnet/goal_%_val.h5
+	taxpose train $< --val data/partnet/goal_$*_val.h5 -o runs/partnet_$* $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_$*)
+runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
+	taxpose train $< --val data/partnet/all_val.h5 -o runs/partnet_goal_flow $(PN_SET) --method goal-flow \
+	$(PN_STOP) $(call resume,runs/partnet_goal_flow)
+# The end-to-end baselines (App. G.2.4) on the expert's step demos of the same pairs (`taxpose data
+# trajectories`: OMPL paths cut into steps of <= 5 cm and 10 deg): E2E BC trained on them; E2E DAgger and
+# Trajectory Flow one DAgger round further (the first policy rolled out from every training start, 8 visited
+# states each labelled with the expert's step from there, aggregated with the steps), each stopped as above.
+data/partnet/%_steps.h5: data/partnet/%.h5
+	taxpose data trajectories $< -o $@
+PN_STEP_VAL = --val data/partnet/all_val_steps.h5
+runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
+	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_e2e_bc --method e2e-bc $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_e2e_bc)
+runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
+	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_traj_flow0 --method traj-flow $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_traj_flow0)
+data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
+	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@
+runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
+	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_e2e_dagger --method e2e-dagger $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_e2e_dagger)
+runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
+	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_traj_flow --method traj-flow $(PN_SET) $(PN_STOP) \
+	$(call resume,runs/partnet_traj_flow)
+results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
+	taxpose eval partnet -m $< $(PN_EVAL) -o $@
+data/models/partnet_gc.pt: runs/partnet_gc/model.pt
+	taxpose export $< -o $@ --weights int8
+PN_EVAL = --data data/partnet/all_test.h5 --seed 0
+results/partnet_gc.json: data/models/partnet_gc.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 results/partnet_goal_flow.json: runs/partnet_goal_flow/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@

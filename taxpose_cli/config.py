@@ -18,6 +18,7 @@ from typing import Any
 from taxpose_cli.errors import TaxposeError
 from taxpose_cli.losses import LossConfig
 from taxpose_cli.model.goal_flow import GoalFlowConfig
+from taxpose_cli.model.step_policy import PolicyConfig
 from taxpose_cli.model.taxpose import ModelConfig
 
 ROTATION_MODES = ("so3", "yaw", "tilt", "yaw_tilt", "none")
@@ -121,11 +122,14 @@ class TrainConfig:
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     goal_flow: GoalFlowConfig = field(default_factory=GoalFlowConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     sample: SampleConfig = field(default_factory=SampleConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self):
+        if self.model.method == "e2e" and self.policy.max_steps < 1:
+            raise ValueError("model.method = 'e2e' is a step policy: policy.max_steps must be ≥ 1")
         for role in ("action", "anchor"):
             if self.model.method == "taxpose" and self.sample.points(role) < self.model.k:
                 raise ValueError(f"sample.{role}_points = {self.sample.points(role)} is fewer than model.k = "

@@ -176,10 +176,39 @@ class Predictor:
     def pose(self, points_a, points_b, goal: int | None, where_a="action", where_b="anchor", spread=None):
         """The cross-pose (4, 4) float64 of clouds (K_a, 3), (K_b, 3) in their own frame (class doc), from
         ``self.ensemble`` subsets in one batch. ``spread``, a list, receives the members' RMS point distances
-        from the combined pose (:func:`combine_poses`)."""
+        from the combined pose (:func:`combine_poses`). A step policy (``policy.max_steps`` > 0) is rolled out."""
+        P_a, P_b = self.check(points_a, where_a), self.check(points_b, where_b)
+        if self.cfg.policy.max_steps > 0:
+            return self.rollout(P_a, P_b, goal)
+        return self._one_shot(P_a, P_b, goal, spread)
+
+    def rollout(self, P_a, P_b, goal: int | None, visited: list | None = None):
+        """A step policy's pose (4, 4): its steps applied to the action cloud one after another, at most
+        ``policy.max_steps``, ending early at a step under ``policy.stop_m`` and ``policy.stop_deg``. ``visited``,
+        a list, receives the pose after each step (the states a DAgger round relabels)."""
+        import math
+
         import numpy as np
 
-        P_a, P_b = self.check(points_a, where_a), self.check(points_b, where_b)
+        pol = self.cfg.policy
+        T, X = np.eye(4), P_a
+        for _ in range(pol.max_steps):
+            D = self._one_shot(X, P_b, goal, None)
+            c_before = X.mean(axis=0)
+            X = X @ D[:3, :3].T + D[:3, 3]
+            T = D @ T
+            if visited is not None:
+                visited.append(T.copy())
+            moved = float(np.linalg.norm(X.mean(axis=0) - c_before))
+            turn = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(D[:3, :3]) - 1) / 2))))
+            if moved < pol.stop_m and turn < pol.stop_deg:
+                break
+        return T
+
+    def _one_shot(self, P_a, P_b, goal: int | None, spread):
+        """The network's one pose (4, 4) of checked clouds, centred for exact equivariance (class doc)."""
+        import numpy as np
+
         c_a = P_a.mean(axis=0)
         c_b = P_b.mean(axis=0) if self.cfg.model.method == "taxpose" else c_a
         A, B = P_a - c_a, P_b - c_b

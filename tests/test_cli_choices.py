@@ -24,7 +24,7 @@ GEN_PN = ("data", "generate", "partnet")
 EVAL_PN = ("eval", "partnet", "-m", "model.pt")
 DEVICE, PRECISION = ("auto", "cpu", "cuda"), ("auto", "fp32", "bf16")
 CASES = [
-    (TRAIN, "--device", DEVICE), (TRAIN, "--precision", PRECISION), (TRAIN, "--method", ("taxpose", "goal-flow")),
+    (TRAIN, "--device", DEVICE), (TRAIN, "--precision", PRECISION), (TRAIN, "--method", ("taxpose", "goal-flow", "e2e-bc", "e2e-dagger", "traj-flow")),
     (("pretrain", "--category", "mug", "-o", "e.pt"), "--device", DEVICE),
     (("pretrain", "--category", "mug", "-o", "e.pt"), "--precision", PRECISION),
     (PREDICT, "--device", DEVICE), (PREDICT, "--precision", PRECISION), (PREDICT, "--combine", ("mean", "robust")),
@@ -42,7 +42,7 @@ CASES = [
     (("data", "objects", "ndf"), "--object", ("mug", "bowl", "bottle")),
     (GEN_PN, "--goal", ("in", "on", "left", "right", "all")), (GEN_PN, "--split", ("train", "test")),
     (GEN_PN, "--action-cloud", ("full", "rendered")),
-    (EVAL_PN, "--method", ("auto", "taxpose", "goal-flow")), (EVAL_PN, "--goal", ("in", "on", "left", "right", "all")),
+    (EVAL_PN, "--method", ("auto", "taxpose", "goal-flow", "e2e-bc", "e2e-dagger", "traj-flow")), (EVAL_PN, "--goal", ("in", "on", "left", "right", "all")),
     (EVAL_PN, "--device", DEVICE), (EVAL_PN, "--precision", PRECISION),
 ]
 
@@ -103,7 +103,10 @@ def test_the_enums_agree_with_the_values_the_code_accepts():
 
     values = lambda enum: tuple(m.value for m in enum)  # noqa: E731
     assert values(Combine) == COMBINE_MODES and values(WeightFormat) == WEIGHT_FORMATS
-    assert tuple(v.replace("-", "_") for v in values(Method)) == METHODS
+    from taxpose_cli.commands.train import STEP_METHODS
+
+    networks = {STEP_METHODS.get(v.replace("-", "_"), v.replace("-", "_")) for v in values(Method)}
+    assert networks == set(METHODS)  # every network is trainable, and every --method names one
     assert values(ndf.NDFObject) == CATEGORIES and values(ndf.Protocol) == PROTOCOLS
     assert values(ndf.GripperView) == GRIPPER_VIEWS and values(ndf.Split) == SPLIT_NAMES
     assert set(values(ndf.EvalSplit)) == set(SPLIT_NAMES) - {"train"}

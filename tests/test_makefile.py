@@ -68,8 +68,25 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     assert "--method goal-flow" in _one(lines, "taxpose train", "-o runs/partnet_goal_flow ")
     per_goal = _one(lines, "taxpose eval partnet", "results/partnet_per_goal.json")
     assert all(f"-m runs/partnet_{g}/model.pt" in per_goal for g in goals)
-    _one(lines, "taxpose eval partnet", "-m runs/partnet_gc/model.pt")
+    _one(lines, "taxpose eval partnet", "-m data/models/partnet_gc.pt")  # the shipped GC model is the measured one
+    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc/model.pt", "data/models/partnet_gc.pt")
     _one(lines, "taxpose eval partnet", "-m runs/partnet_goal_flow/model.pt")
+    # every model stops on validation pairs of the seen instances (never the test ones)
+    for run in ("gc", *goals, "goal_flow", "e2e_bc", "e2e_dagger", "traj_flow"):
+        line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
+        assert "--val data/partnet/" in line and "--patience" in line and "_test" not in line
+    for stem in ("all_val", *(f"goal_{g}_val" for g in goals)):
+        assert "--split test" not in _one(lines, "taxpose data generate partnet", f"-o data/partnet/{stem}.h5")
+    # the end-to-end baselines: expert steps, one DAgger round for DAgger and Trajectory Flow
+    _one(lines, "taxpose data trajectories", "data/partnet/all.h5 ", "-o data/partnet/all_steps.h5")
+    assert "--method e2e-bc" in _one(lines, "taxpose train", "data/partnet/all_steps.h5", "-o runs/partnet_e2e_bc ")
+    for method, first in (("e2e-dagger", "e2e_bc"), ("traj-flow", "traj_flow0")):
+        agg = _one(lines, "taxpose data dagger", f"-m runs/partnet_{first}/model.pt")
+        assert "--steps data/partnet/all_steps.h5" in agg
+        run = method.replace("-", "_")
+        line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
+        assert f"--method {method}" in line and f"data/partnet/dagger_{first}.h5" in line
+        _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
 
 
 def _parse(line: str) -> None:

@@ -66,7 +66,7 @@ def test_ground_truth_puts_the_action_at_its_goal():
     from taxpose_partnet.demos import DemoMaker, Settings
     from taxpose_partnet.goals import place
 
-    maker = DemoMaker(Settings(goal="in", split="train", n=4, seed=3, **SMALL))
+    maker = DemoMaker(Settings(goal="in", split="train", n=4, seed=3, site="nominal", **SMALL))
     try:
         for i in (0, 3):
             demo = maker.make(i)
@@ -88,6 +88,49 @@ def test_ground_truth_puts_the_action_at_its_goal():
             scene.move(body, T[:3, :3] @ goal_pos, theta)
             assert not scene.collides(body, scene.anchor.body), f"demo {i}: goal pose collides"
             scene.remove(body)
+    finally:
+        maker.close()
+
+
+def _goal_base(demo):
+    """The action's base position at its goal, world frame (R g), found from the demo alone: every action point
+    is a point of the object's full cloud moved to the start, so T maps it onto one moved to the goal."""
+    from taxpose_partnet.action_objects import cloud
+
+    T = demo.transform
+    rc = (cloud(demo.action_id) * demo.action_scale) @ T[:3, :3].T
+    moved = demo.action_points @ T[:3, :3].T + T[:3, 3]
+    cands = moved[0] - rc  # one per cloud point that action point 0 may be
+    err = [np.linalg.norm(moved[1:8, None] - (rc[None] + b), axis=-1).min(axis=1).max() for b in cands]
+    assert min(err) < 1e-4
+    return cands[int(np.argmin(err))]
+
+
+def test_goal_sites_vary_within_their_region():
+    from taxpose_partnet.demos import DemoMaker, Settings
+
+    maker = DemoMaker(Settings(goal="in", split="train", n=14, seed=3, categories=("microwave",), cameras=1,
+                               width=120, height=90, anchor_yaw_deg=0.0))
+    try:
+        by_pair: dict = {}
+        for i in range(4):  # two demos of each of two instances (14 demos are dealt two per instance)
+            demo = maker.make(i)
+            inst, _ = maker.pair(i)
+            b = _goal_base(demo)  # no yaw: the anchor frame
+            scene = maker.scene
+            anchor = scene.load_anchor(maker.library.get(inst))
+            body = scene.add_action(demo.action_id, demo.action_scale, b)
+            try:
+                assert not scene.collides(body, anchor.body), f"demo {i}: goal pose collides"
+                lo, hi = (np.asarray(v) for v in maker.library.get(inst).procedural["cavity"])
+                blo, bhi = (np.asarray(v) for v in scene.p.getAABB(body, physicsClientId=scene.client))
+                centre = (blo + bhi) / 2
+                assert np.all(centre[:2] > lo[:2]) and np.all(centre[:2] < hi[:2]), f"demo {i}: not in the cavity"
+            finally:
+                scene.remove(body)
+            by_pair.setdefault(inst, []).append(b)
+        spread = [np.ptp(np.array(v)[:, :2], axis=0).max() for v in by_pair.values() if len(v) > 1]
+        assert spread and max(spread) > 0.02  # demos of one instance put the action at different places
     finally:
         maker.close()
 

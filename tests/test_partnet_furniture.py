@@ -29,7 +29,7 @@ def test_split_sizes_and_determinism(library):
     b, _ = furniture.make_instance("oven_003")
     assert all(np.array_equal(x[0], y[0]) for pa, pb in zip(a, b) for x, y in zip(pa.boxes, pb.boxes))
     hinges = {furniture.make_instance(f"fridge_{i:03d}")[1]["hinge"] for i in range(9)}
-    assert hinges == {"left", "right"}  # door sides vary
+    assert {"left", "right"} <= hinges  # door sides vary (and the unseen French doors open both ways)
 
 
 def test_layout_files(library):
@@ -154,3 +154,28 @@ def test_loader_errors_name_the_file(tmp_path):
         read_instance(obj)
     with pytest.raises(TaxposeError, match="no such folder"):
         Library(tmp_path / "missing")
+
+
+def test_unseen_instances_are_new_designs():
+    # seen and unseen instances come from disjoint structural templates, every category has two seen ones
+    for category in furniture.CATEGORIES:
+        seen = {furniture.make_instance(i)[1]["variant"] for i in furniture.instance_ids(category, "train")}
+        unseen = {furniture.make_instance(i)[1]["variant"] for i in furniture.instance_ids(category, "test")}
+        assert len(seen) >= 2 and unseen and not seen & unseen, category
+        assert seen == set(furniture.VARIANTS[category][0]) and unseen <= set(furniture.VARIANTS[category][1])
+
+
+def test_templates_differ_in_structure():
+    # a top-freezer and French-door fridge have two doors; a two-column cabinet twice the drawers per row
+    def doors(i):
+        return sum(p.kind == "revolute" for p in furniture.make_instance(i)[0])
+
+    by_variant = {furniture.make_instance(f"fridge_{k:03d}")[1]["variant"]: f"fridge_{k:03d}" for k in range(9)}
+    assert doors(by_variant["one_door"]) == 1
+    assert doors(by_variant["top_freezer"]) == 2 and doors(by_variant["french_doors"]) == 2
+    wm = furniture.make_instance("washingmachine_000")[0][1]  # the round door: slabs narrowing to the rim
+    n = furniture.ROUND_SLABS
+    widths = [hi[1] - lo[1] for lo, hi in wm.boxes[:n]]
+    mid = widths[n // 2]
+    assert mid == max(widths) and widths[0] < 0.5 * mid and widths[-1] < 0.5 * mid
+    assert widths[: n // 2] == sorted(widths[: n // 2])  # widening to the middle

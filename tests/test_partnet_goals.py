@@ -53,9 +53,15 @@ def test_goal_sites_are_collision_free_and_in_their_region(scene_lib, category):
             if goal == "in":
                 lo, hi = (np.asarray(v) for v in inst.procedural["cavity"])
                 assert np.all(site.support >= lo - 0.011) and np.all(site.support <= hi + 0.011), inst_id
-            elif goal == "on":
-                assert bottom >= static_hi[2] - 0.05, inst_id
+            elif goal == "on":  # on a top surface: standing on the anchor, nothing of it overhead
+                assert bottom >= 0.5 * static_hi[2], inst_id
                 assert np.all(site.support[:2] > static_lo[:2]) and np.all(site.support[:2] < static_hi[:2])
+                grid = np.stack(np.meshgrid(np.linspace(-0.02, 0.02, 3), np.linspace(-0.02, 0.02, 3)), -1).reshape(-1, 2)
+                tops = np.column_stack([site.support[:2] + grid, np.full(len(grid), bottom + 0.2)])
+                up, _, _ = scene.rays(tops, tops + [0, 0, 3.0])
+                assert not (up == scene.anchor.body).any(), f"{inst_id}: the anchor is above its 'on' site"
+                down, _, hit = scene.rays(tops - [0, 0, 0.15], tops - [0, 0, 3.0])
+                assert (down == scene.anchor.body).all() and np.allclose(hit[:, 2], site.support[2], atol=0.03)
             else:
                 side = site.support[1] - all_hi[1] if goal == "left" else all_lo[1] - site.support[1]
                 assert side == pytest.approx(SIDE_OFFSET) and bottom == pytest.approx(0.0, abs=0.01), inst_id
@@ -126,3 +132,45 @@ def test_goal_sites_do_not_depend_on_other_pybullet_clients(scene_lib):
         second.close()
         p.disconnect(other)
     assert alone == beside == set(DEFINED["drawer"])
+
+
+@pytest.mark.parametrize("category", ["microwave", "fridge", "drawer", "washingmachine"])
+def test_drawn_sites_stay_in_their_region(scene_lib, category):
+    scene, lib = scene_lib
+    inst_id = furniture.instance_ids(category, "train")[1]
+    inst = lib.get(inst_id)
+    scene.load_anchor(inst)
+    sites = find_sites(scene)
+    rng = np.random.default_rng(0)
+    lo, hi = (np.asarray(v) for v in inst.procedural["cavity"])
+    static_lo, static_hi = scene.anchor_aabb("static")
+    for goal, site in sites.items():
+        if site is None:
+            continue
+        drawn = [site.draw(rng) for _ in range(30)]
+        supports = np.array([d.support for d in drawn])
+        assert len(np.unique(supports.round(3), axis=0)) > 3, f"{inst_id} {goal}: the site does not vary"
+        if goal == "in":
+            assert np.all(supports >= lo - 0.011) and np.all(supports <= hi + 0.011), inst_id
+        elif goal == "on":
+            assert np.all(supports[:, :2] > static_lo[:2]) and np.all(supports[:, :2] < static_hi[:2])
+            assert np.ptp(supports[:, 2]) < 0.03 + 1e-9  # one surface level
+        else:
+            _, all_hi = scene.anchor_aabb("all")
+            all_lo, _ = scene.anchor_aabb("all")
+            side = supports[:, 1] - all_hi[1] if goal == "left" else all_lo[1] - supports[:, 1]
+            assert np.all(side >= SIDE_OFFSET - 1e-9) and np.all(side <= SIDE_OFFSET + 0.1 + 1e-9)
+        placed = [fits(scene, d, "block", 2.0) for d in drawn[:6]]
+        assert any(p is not None for p in placed), f"{inst_id} {goal}: no drawn site takes a small block"
+
+
+def test_fits_refuses_a_footprint_hanging_over_an_edge(scene_lib):
+    scene, lib = scene_lib
+    scene.load_anchor(lib.get("oven_000"))
+    site = find_sites(scene, ("on",))["on"]
+    from taxpose_partnet.goals import GoalSite
+
+    assert fits(scene, site, "block", 2.0) is not None
+    static_lo, _ = scene.anchor_aabb("static")
+    edge = GoalSite("on", np.array([static_lo[0], site.support[1], site.support[2]]), site.ceiling)
+    assert fits(scene, edge, "block", 2.0) is None  # half its footprint over the front edge

@@ -37,9 +37,11 @@ class Settings:
     objects: str | None = None  # a PartNet-Mobility-layout folder; None: the procedural furniture
     categories: tuple = ()  # restrict to these anchor categories (empty: all)
     actions: tuple = tuple(ACTION_OBJECTS)
-    cameras: int = 4
-    width: int = 320
-    height: int = 240
+    camera: str = "random"  # random: the reference's one camera drawn per sample; fixed: its fixed one; arc
+    cameras: int = 4  # cameras of the arc model
+    width: int = 640  # the reference's 640 × 480
+    height: int = 480
+    site: str = "random"  # random: each demo's goal site drawn from the goal's region; nominal: one per instance
     anchor_yaw_deg: float = 22.5  # |yaw| bound of the anchor and its goal; 0: none
     action_cloud: str = "full"  # full: the object's whole cloud (the reference); rendered: what the cameras see
     action_points: int = 200
@@ -53,6 +55,12 @@ class Settings:
             raise TaxposeError("--goal", f"{self.goal!r}; expected one of {', '.join(GOALS)} or all")
         if self.split not in ("train", "test"):
             raise TaxposeError("--split", f"{self.split!r}; expected train or test")
+        from taxpose_partnet.render import CAMERA_MODELS
+
+        if self.camera not in CAMERA_MODELS:
+            raise TaxposeError("--camera", f"{self.camera!r}; expected one of {', '.join(CAMERA_MODELS)}")
+        if self.site not in ("random", "nominal"):
+            raise TaxposeError("--site", f"{self.site!r}; expected random or nominal")
         if self.action_cloud not in ("full", "rendered"):
             raise TaxposeError("--action-cloud", f"{self.action_cloud!r}; expected full or rendered")
         bad = [a for a in self.actions if a not in ACTION_OBJECTS]
@@ -150,7 +158,11 @@ class DemoMaker:
         tries += [(a, ACTION_OBJECTS[a].scale[0]) for a in s.actions]
         for name, scale in tries:
             scale = ACTION_OBJECTS[name].random_scale(rng) if scale is None else scale
-            g = fits(scene, site, name, scale)
+            drawn = [site.draw(rng) for _ in range(3)] if s.site == "random" else []
+            for where in drawn + [site]:  # the nominal site last
+                g = fits(scene, where, name, scale)
+                if g is not None:
+                    break
             if g is not None:
                 break
         if g is None:
@@ -180,20 +192,25 @@ class DemoMaker:
                     anchor_scale=1.0, goal=GOALS.index(goal) if s.goal == "all" else -1, seed=seed, transform=T)
 
     def _start(self, rng, body, anchor):
-        """A collision-free start (visible, for rendered action clouds) and the rendered scene."""
-        from taxpose_partnet.render import cameras
+        """A collision-free start and the scene rendered by the settings' cameras, each attempt drawing both anew.
+
+        As the reference, the action object must be in view (its render's action mask non-empty), even when its
+        full cloud is what the demo stores; a rendered action cloud needs 10 points. The earlier ``arc`` model
+        accepts an unseen action with a full cloud, as it did."""
+        from taxpose_partnet.render import camera_rig
 
         s, scene = self.s, self.scene
         lo, hi = scene.anchor_aabb("all")
+        need = 10 if s.action_cloud == "rendered" else (0 if s.camera == "arc" else 1)
         for attempt in range(200):
             start = rng.uniform(START_LO, START_HI)
             scene.move(body, start)
             if scene.collides(body, anchor.body):
                 continue
-            pts, ids = scene.render(cameras((lo + hi) / 2, s.cameras, rng, s.width, s.height))
+            pts, ids = scene.render(camera_rig(s.camera, (lo + hi) / 2, rng, s.cameras, s.width, s.height))
             if (ids == anchor.body).sum() < 20:
                 continue
-            if s.action_cloud == "full" or (ids == body).sum() >= 10 or attempt >= 150:
+            if (ids == body).sum() >= need or attempt >= 150:
                 return start, pts, ids
         raise RuntimeError("no collision-free start with the anchor in view")
 
@@ -217,10 +234,12 @@ def fps(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 _CLOUD_SCENES: dict = {}
 
 
-def furniture_cloud(instance_id: str, rng: np.random.Generator, objects: str | None = None) -> np.ndarray:
-    """One rendered cloud (K, 3) of a furniture instance as the task sees it: part opened, random yaw and
-    cameras (for embedding pretraining, ``Category.sample_cloud``)."""
-    from taxpose_partnet.render import cameras
+def furniture_cloud(instance_id: str, rng: np.random.Generator, objects: str | None = None,
+                    camera: str = "random") -> np.ndarray:
+    """One rendered cloud (K, 3) of a furniture instance as the task sees it: part opened, random yaw, the
+    task's cameras (by default the reference's one random camera; for embedding pretraining,
+    ``Category.sample_cloud``). A view that misses the anchor is drawn again."""
+    from taxpose_partnet.render import camera_rig
 
     if objects not in _CLOUD_SCENES:
         from taxpose_partnet.mobility import Library
@@ -231,5 +250,8 @@ def furniture_cloud(instance_id: str, rng: np.random.Generator, objects: str | N
     anchor = scene.load_anchor(library.get(instance_id))
     scene.set_yaw(math.radians(float(rng.uniform(-22.5, 22.5))))
     lo, hi = scene.anchor_aabb("all")
-    pts, ids = scene.render(cameras((lo + hi) / 2, 4, rng))
+    for _ in range(20):
+        pts, ids = scene.render(camera_rig(camera, (lo + hi) / 2, rng))
+        if (ids == anchor.body).sum() >= 20:
+            break
     return pts[ids == anchor.body]

@@ -27,17 +27,22 @@ class Method(str, Enum):
     auto = "auto"
     taxpose = "taxpose"
     goal_flow = "goal-flow"
+    e2e_bc = "e2e-bc"
+    e2e_dagger = "e2e-dagger"
+    traj_flow = "traj-flow"
 
 
 def evaluate(
-    model: list[Path] = typer.Option(..., "--model", "-m", help="Checkpoint (model.pt of `taxpose train`); repeat "
-                                                               "it with one per-goal model each to evaluate "
-                                                               "them together (each on its goal's pairs)."),
+    model: Optional[list[Path]] = typer.Option(None, "--model", "-m",
+                                               help="Checkpoint (model.pt of `taxpose train`); repeat it with one "
+                                                    "per-goal model each to evaluate them together (each on its "
+                                                    "goal's pairs) [the shipped data/models/partnet_gc.pt]."),
     data: Optional[Path] = typer.Option(None, "--data", help="HDF5 test pairs (`taxpose data generate partnet "
                                                             "--split test`); without it they are made here."),
     out: str = typer.Option("results.json", "--out", "-o", help="results.json path, or - for stdout."),
-    method: Method = typer.Option(Method.auto, "--method", help="auto (from the checkpoint), taxpose or goal-flow; "
-                                  "other than auto, the checkpoint must be of it."),
+    method: Method = typer.Option(Method.auto, "--method", help="auto (from the checkpoint), taxpose, goal-flow, "
+                                  "e2e-bc, e2e-dagger or traj-flow (step policies, rolled out to their final "
+                                  "pose); other than auto, the checkpoint must be of it."),
     goal: Goal = typer.Option(Goal.all, "--goal", help="Without --data: the goal of the test pairs made here."),
     trials: int = typer.Option(250, "--trials", help="Without --data: test pairs to make, one trial each (over "
                                                      "every unseen instance × goal)."),
@@ -52,6 +57,7 @@ def evaluate(
     """Evaluate a model on unseen PartNet-Mobility anchors: E_R (°) and E_t (m) per category and goal.
 
     Examples:
+      taxpose eval partnet --goal in                 (the shipped goal-conditioned model, pairs made here)
       taxpose eval partnet -m runs/pm_in/model.pt --data data/partnet/test_in.h5 -o results.json
       taxpose eval partnet -m runs/pm_gc/model.pt --goal all --trials 500 -o gc.json
       taxpose eval partnet -m runs/goal_flow/model.pt --method goal-flow --data test.h5
@@ -67,6 +73,12 @@ def evaluate(
     n = merge_alias(trials, 250, num, "-n/--num", "--trials")
     if out != "-":
         check_writable(out)  # now, not after the pairs are rendered and predicted
+    if not model:
+        from taxpose_cli.checkpoint import shipped_model
+
+        model = [shipped_model("partnet.gc")]
+        if not model[0].is_file():
+            raise TaxposeError("--model", f"missing: no shipped model {model[0]}; give -m FILE")
     for path in model:
         load_checkpoint(path)  # refuse a bad checkpoint before rendering anything
     with tempfile.TemporaryDirectory() as tmp:
@@ -127,16 +139,17 @@ def route(models: list[_Method]) -> dict:
 
 
 def load_method(path: Path, method: str, device: str, precision: str, seed: int) -> _Method:
-    """Load a TAX-Pose or Goal Flow checkpoint through the core's Predictor (it dispatches on
-    ``model.method``); ``method`` other than "auto" must agree with the checkpoint."""
+    """Load a checkpoint through the core's Predictor (it dispatches on ``model.method`` and rolls a step
+    policy out); ``method`` other than "auto" must agree with the checkpoint (``policy.label`` names the step
+    methods)."""
     from taxpose_cli.inference import Predictor
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.model import num_goals
 
     if method not in tuple(Method):
-        raise TaxposeError("--method", f"{method!r}; expected auto, taxpose or goal-flow")
+        raise TaxposeError("--method", f"{method!r}; expected one of {', '.join(m.value for m in Method)}")
     pr = Predictor(path, device, precision, seed)
-    found = pr.cfg.model.method.replace("_", "-")
+    found = pr.cfg.policy.label or pr.cfg.model.method.replace("_", "-")
     if method != "auto" and method != found:
         raise TaxposeError(path, f"is a {found} checkpoint, not {method}")
     conditioned = num_goals(pr.cfg) > 0

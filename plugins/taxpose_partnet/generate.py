@@ -27,6 +27,17 @@ class Split(str, Enum):
     test = "test"
 
 
+class CameraModel(str, Enum):
+    random = "random"
+    fixed = "fixed"
+    arc = "arc"
+
+
+class SiteModel(str, Enum):
+    random = "random"
+    nominal = "nominal"
+
+
 class ActionCloud(str, Enum):
     full = "full"
     rendered = "rendered"
@@ -48,8 +59,17 @@ def generate(
                                                                  "(default: the procedural furniture)."),
     categories: str = typer.Option("all", "--categories", help="Comma-separated anchor categories, or all."),
     actions: str = typer.Option("all", "--actions", help="Comma-separated action objects, or all."),
-    cameras: int = typer.Option(4, "--cameras", help="Cameras on an arc in front of the anchor."),
-    image_size: str = image_size_option("320x240"),
+    camera: CameraModel = typer.Option(CameraModel.random, "--camera",
+                                       help="random: the reference's one camera, drawn per sample (radius √8, "
+                                            "azimuth 30–150°, elevation 30–60°, looking at (0, 0, 0.5)); fixed: "
+                                            "its fixed one at (−3, 0, 1.2); arc: --cameras jittered cameras on a "
+                                            "±70° arc (this project's earlier, far more complete view)."),
+    cameras: int = typer.Option(4, "--cameras", help="Cameras of the arc model."),
+    image_size: str = image_size_option("640x480"),
+    site: SiteModel = typer.Option(SiteModel.random, "--site",
+                                   help="random: each demo's goal drawn anywhere in the goal's region (the free "
+                                        "cavity floor, the top surface, beside the object); nominal: one fixed "
+                                        "site per instance and goal (the earlier rule)."),
     anchor_yaw: float = typer.Option(22.5, "--anchor-yaw", help="Max |yaw| (degrees) of the anchor and its goal; 0: none."),
     action_cloud: ActionCloud = typer.Option(ActionCloud.full, "--action-cloud",
                                              help="full: the object's whole cloud (as the reference); "
@@ -82,7 +102,7 @@ def generate(
         raise TaxposeError("--workers", f"{workers}; expected ≥ 1")
     settings = Settings(goal=goal, split=split, n=n, seed=seed, objects=str(objects.resolve()) if objects else None,
                         categories=_names(categories, None), actions=_names(actions, tuple(ACTION_OBJECTS)),
-                        cameras=cameras, width=width, height=height, anchor_yaw_deg=anchor_yaw,
+                        camera=camera.value, cameras=cameras, width=width, height=height, anchor_yaw_deg=anchor_yaw, site=site.value,
                         action_cloud=action_cloud, action_points=action_points, anchor_points=anchor_points,
                         extra={"shard": f"{index}/{count}"})
     if settings.categories:

@@ -2,8 +2,9 @@
 
 The anchor is loaded with a fixed base, its chosen part opened to 90% of the joint range (as the reference
 does) and set on the floor (lowest point at z = 0). An optional yaw turns it about the world z axis through
-the origin. Cameras (PyBullet's tiny renderer, DIRECT mode) stand on an arc in front of the object (−x);
-each pixel with a body in it becomes a world point labelled with the body's id.
+the origin. Cameras (PyBullet's tiny renderer, DIRECT mode) stand in front of the object (−x): by default the
+reference's one camera, drawn at random per sample (``reference_camera``); each pixel with a body in it becomes
+a world point labelled with the body's id.
 """
 
 from __future__ import annotations
@@ -168,12 +169,68 @@ class Scene:
         return np.concatenate(pts), np.concatenate(ids)
 
 
+# The reference's camera: rpad.partnet_mobility_utils' PMRenderEnv with rpad.pybullet_libs' Camera. 640 × 480 px,
+# focal length 450 px (a vertical field of view of 2·atan(240/450) = 56.1°), near 0.01 m, far 10 m, looking at the
+# world point (0, 0, 0.5) with +z up. pm_placement.py stands it at (−3, 0, 1.2); with randomize_camera each sample
+# draws it anew (``set_camera("random")``): radius √8, azimuth 30°–150°, elevation 30°–60°, placed by the
+# reference's own formula (``sample_az_ele``), redrawn until the action object is in view.
+REF_WIDTH, REF_HEIGHT, REF_FOCAL_PX = 640, 480, 450.0
+REF_TARGET = (0.0, 0.0, 0.5)
+REF_FIXED_EYE = (-3.0, 0.0, 1.2)
+REF_RADIUS = math.sqrt(8.0)
+REF_AZIMUTH_DEG = (30.0, 150.0)
+REF_ELEVATION_DEG = (30.0, 60.0)
+CAMERA_MODELS = ("random", "fixed", "arc")  # the reference's random one per sample, its fixed one, the earlier arc
+
+
+def reference_fov_deg(height: int = REF_HEIGHT) -> float:
+    """Vertical field of view of the reference's 450 px focal length at ``height`` pixels."""
+    return math.degrees(2 * math.atan((height / 2) / REF_FOCAL_PX))
+
+
+def reference_eye(azimuth: float, elevation: float, radius: float = REF_RADIUS) -> tuple[float, float, float]:
+    """The reference's camera position for an azimuth and elevation in radians (``sample_az_ele``, whose formula
+    this keeps: x = −r cos(el) sin(az), y = r cos(az), z = r sin(el) sin(az); always in front, −x)."""
+    return (-radius * math.cos(elevation) * math.sin(azimuth), radius * math.cos(azimuth),
+            radius * math.sin(elevation) * math.sin(azimuth))
+
+
+def reference_camera(rng: np.random.Generator | None = None, width: int = REF_WIDTH,
+                     height: int = REF_HEIGHT) -> Camera:
+    """The reference's camera: with ``rng`` one random placement (``set_camera("random")``), else its fixed one.
+    The focal length stays 450 px at 640 × 480 and scales with ``width`` × ``height``."""
+    import pybullet as p
+
+    if rng is None:
+        eye = REF_FIXED_EYE
+    else:
+        az = math.radians(float(rng.uniform(*REF_AZIMUTH_DEG)))
+        el = math.radians(float(rng.uniform(*REF_ELEVATION_DEG)))
+        eye = reference_eye(az, el)
+    view = p.computeViewMatrix(list(eye), list(REF_TARGET), [0, 0, 1])
+    proj = p.computeProjectionMatrixFOV(reference_fov_deg(REF_HEIGHT), width / height, 0.01, 10.0)
+    return Camera(view, proj, width, height)
+
+
+def camera_rig(model: str, target, rng: np.random.Generator | None, n: int = 4, width: int = REF_WIDTH,
+               height: int = REF_HEIGHT) -> list[Camera]:
+    """The cameras of one rendering under a generator's camera model: ``random`` (one reference camera, drawn
+    from ``rng``), ``fixed`` (the reference's fixed one) or ``arc`` (``n`` jittered cameras around ``target``)."""
+    if model == "random":
+        return [reference_camera(rng, width, height)]
+    if model == "fixed":
+        return [reference_camera(None, width, height)]
+    if model == "arc":
+        return cameras(target, n, rng, width, height)
+    raise ValueError(f"unknown camera model {model!r} (known: {', '.join(CAMERA_MODELS)})")
+
+
 def cameras(target, n: int = 4, rng: np.random.Generator | None = None, width: int = 320, height: int = 240,
             spread_deg: float = 70.0, distance: float = 3.0, height_m: float = 1.5) -> list[Camera]:
-    """``n`` cameras on an arc in front of ``target`` (world −x side), spanning ±``spread_deg`` of azimuth.
+    """``n`` cameras on an arc in front of ``target`` (world −x side), spanning ±``spread_deg`` of azimuth
+    (the ``arc`` camera model: this project's earlier one, far more complete than the reference's).
 
-    With ``rng`` each camera is jittered: azimuth ±10°, distance ±0.4 m, height 1.0 – 2.0 m (the reference's
-    randomised camera around its fixed one at (−3, 0, 1.2)).
+    With ``rng`` each camera is jittered: azimuth ±10°, distance ±0.4 m, height 1.0 – 2.0 m.
     """
     import pybullet as p
 

@@ -207,3 +207,9 @@ def import_(
         goal_names, n = [], len(generator["indices"])
     write_dataset(out, demos, task=task, phase=phase, generator=generator, seed=seed, goal_names=goal_names)
     typer.echo(f"wrote {out}: {n} demos from {source}", err=True)
+
+
+from taxpose_cli.commands.trajectories import dagger, trajectories  # noqa: E402  (typer-only at import)
+
+app.command("trajectories")(trajectories)
+app.command("dagger")(dagger)

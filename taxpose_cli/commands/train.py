@@ -14,6 +14,19 @@ from taxpose_cli.options import Device, Precision, device_option, precision_opti
 class Method(str, Enum):
     taxpose = "taxpose"
     goal_flow = "goal-flow"
+    e2e_bc = "e2e-bc"
+    e2e_dagger = "e2e-dagger"
+    traj_flow = "traj-flow"
+
+
+# the end-to-end baselines (App. G.2.4): a step policy rolled out for policy.max_steps, trained on step demos
+# (`taxpose data trajectories`, `taxpose data dagger`); E2E BC and DAgger share their network, Trajectory Flow
+# is Goal Flow's network predicting each step's flow
+STEP_METHODS = {"e2e_bc": "e2e", "e2e_dagger": "e2e", "traj_flow": "goal_flow"}
+ROLLOUT_STEPS = 30  # policy.max_steps unless set: 30 steps of ≤ 5 cm cross 1.5 m
+# no weight decay for them: a step's loss is tiny (a few cm, squared in m²), and Adam's L2 term, whose size does
+# not scale with it, then outweighs the loss's gradient and pulls every step to the mean step
+STEP_DEFAULTS = {"train.weight_decay": 0.0}
 
 
 def train(
@@ -32,7 +45,10 @@ def train(
                                                      help="Embedding checkpoint of `taxpose pretrain` for the anchor."),
     freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
                                           help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
-    method: Method = typer.Option(Method.taxpose, "--method", help="taxpose, or goal-flow (the Goal Flow baseline)."),
+    method: Method = typer.Option(Method.taxpose, "--method",
+                                  help="taxpose; or a baseline: goal-flow, or a step policy on step demos "
+                                       "(`taxpose data trajectories` / `data dagger`): e2e-bc, e2e-dagger, "
+                                       "traj-flow."),
     until: Optional[str] = typer.Option(None, "--until",
                                         help="Stop when the validation metrics meet this, e.g. "
                                              "'val_rot_err_deg<=8 and val_trans_err_m<=0.03' (fit_* without --val)."),
@@ -87,8 +103,11 @@ def train(
         warnings.warn(f"no installed plugin provides task {task_name!r}: using the core defaults", stacklevel=1)
     defaults = dict(found[1].train_defaults) if found else {}
     goal_names = list(ds.info.goal_names)
-    method = method.value.replace("-", "_")  # model.method: taxpose or goal_flow
-    goal_key = "goal_flow.num_goals" if method == "goal_flow" else "model.num_goals"
+    method = method.value.replace("-", "_")  # model.method: taxpose or goal_flow, or a step method's network
+    if method in STEP_METHODS:
+        defaults.update({"policy.label": method.replace("_", "-"), "policy.max_steps": ROLLOUT_STEPS, **STEP_DEFAULTS})
+        method = STEP_METHODS[method]
+    goal_key = "goal_flow.num_goals" if method in ("goal_flow", "e2e") else "model.num_goals"
     defaults["model.method"] = method
     if goal_names:
         defaults.setdefault(goal_key, len(goal_names))

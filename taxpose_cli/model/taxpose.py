@@ -34,14 +34,14 @@ CORRESPONDENCE_MODES = ("attention", "dot")
 WEIGHT_MODES = ("l1_sigmoid", "softmax", "uniform")
 
 
-METHODS = ("taxpose", "goal_flow")
+METHODS = ("taxpose", "goal_flow", "e2e")
 
 
 @dataclass
 class ModelConfig:
     """Architecture of a TAX-Pose model (defaults: the paper's NDF configuration)."""
 
-    method: str = "taxpose"  # "taxpose", or "goal_flow": the Goal Flow baseline (settings in [goal_flow])
+    method: str = "taxpose"  # "taxpose"; "goal_flow": Goal Flow (settings in [goal_flow]); "e2e": a step policy
     emb_dims: int = 512  # embedding width φ, ψ (App. F.1.1 item 6 ablates 16)
     k: int = 20  # DGCNN neighbours, self included
     heads: int = 4  # attention heads of g_T

@@ -1,0 +1,162 @@
+"""`taxpose data trajectories` and `taxpose data dagger`: step demos of the expert for the end-to-end
+baselines (E2E BC, E2E DAgger, Trajectory Flow; :mod:`taxpose_cli.imitation`).
+
+Both write a dataset of step demos of the input's task: the action cloud at a state, the anchor, and the
+expert's step from there as the ``transform``. Each step demo's ``seed`` is the index of the input demo it
+comes from. A killed run resumes (``OUT.partial``): the input demos finished are skipped, and the one cut
+short is planned again (plans are seeded) and its steps written from where they stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _settings(step_m, step_deg, max_checks, voxel, seed):
+    from taxpose_cli.imitation import ExpertSettings
+
+    return ExpertSettings(step_m=step_m, step_deg=step_deg, max_checks=max_checks, voxel=voxel, seed=seed)
+
+
+def _write(out: Path, source, generator: dict, jobs, restart: bool) -> dict:
+    """Run ``jobs`` (input index -> (step demos, hows)) into ``out`` with resume; returns the hows' counts."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from taxpose_cli.dataset import DatasetWriter, partial_path
+    from taxpose_cli.errors import atomic_write
+
+    info = source.info
+    progress_file = Path(str(partial_path(out)) + ".progress.json")
+    writer = DatasetWriter(out, task=info.task, phase=info.phase, generator=generator, seed=info.seed,
+                           goal_names=info.goal_names, resume=not restart)
+    done = {"inputs": 0, "steps": 0, "how": {}}
+    if len(writer) and progress_file.is_file():
+        done = json.loads(progress_file.read_text())
+    skip = len(writer) - done["steps"]  # steps of the input cut short that are on disk already
+    bar = Progress(TextColumn("[bold]expert"), BarColumn(), MofNCompleteColumn(), console=Console(stderr=True))
+    with writer, bar:
+        task = bar.add_task("demos", total=len(source), completed=done["inputs"])
+        for i in range(done["inputs"], len(source)):
+            demos, hows = jobs(i)
+            for d in demos[skip:]:
+                writer.append(d)
+            skip = 0
+            for h in hows:
+                done["how"][h] = done["how"].get(h, 0) + 1
+            done["inputs"], done["steps"] = i + 1, len(writer)
+            with atomic_write(progress_file) as tmp:
+                tmp.write_text(json.dumps(done))
+            bar.update(task, advance=1)
+    progress_file.unlink(missing_ok=True)
+    return done
+
+
+def trajectories(
+    data: Path = typer.Argument(..., help="HDF5 demos (with their goal transforms)."),
+    out: Path = typer.Option(..., "--out", "-o", help="The step demos' HDF5 dataset."),
+    step_m: float = typer.Option(0.05, "--step-m", help="Most centroid travel of one step (m)."),
+    step_deg: float = typer.Option(10.0, "--step-deg", help="Most rotation of one step (degrees)."),
+    max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
+    voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
+    seed: int = typer.Option(0, "--seed", help="Planner seed."),
+    restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
+):
+    """Expert trajectories (OMPL, as `taxpose plan`) from each demo's start to its goal, cut into steps: the
+    training data of E2E BC, and of DAgger's first round.
+
+    Example: taxpose data trajectories data/partnet/all.h5 -o data/partnet/all_steps.h5
+    """
+    from taxpose_cli.dataset import Dataset
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.imitation import trajectory_demos
+
+    s = _settings(step_m, step_deg, max_checks, voxel, seed)
+    if out.exists():
+        raise TaxposeError(out, "exists: remove it first")
+    source = Dataset(data)
+    generator = {"expert": "ompl-se3", "source": str(data), "source_generator": source.info.generator,
+                 **{k: v for k, v in vars(s).items()}}
+
+    def job(i):
+        demo = source[i]
+        steps, how = trajectory_demos(demo, s)
+        for d in steps:
+            d.seed = i
+        return steps, [how]
+
+    done = _write(out, source, generator, job, restart)
+    typer.echo(f"wrote {out}: {done['steps']} steps of {done['inputs']} demos (expert: {done['how']})", err=True)
+
+
+def dagger(
+    data: Path = typer.Argument(..., help="HDF5 demos (with their goal transforms): where the rollouts start."),
+    model: Path = typer.Option(..., "--model", "-m", help="The current step policy (model.pt of `taxpose train`)."),
+    out: Path = typer.Option(..., "--out", "-o", help="The relabelled states' HDF5 dataset."),
+    steps: Optional[Path] = typer.Option(None, "--steps", help="Step demos to aggregate with (the earlier rounds'); "
+                                                              "they are copied into OUT first."),
+    states: int = typer.Option(8, "--states", help="Visited states relabelled per rollout (evenly spread)."),
+    step_m: float = typer.Option(0.05, "--step-m", help="Most centroid travel of one expert step (m)."),
+    step_deg: float = typer.Option(10.0, "--step-deg", help="Most rotation of one expert step (degrees)."),
+    max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
+    voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
+    seed: int = typer.Option(0, "--seed", help="Planner and downsampling seed."),
+    device: str = typer.Option("auto", "--device", help="Where the policy runs: auto, cpu or cuda."),
+    restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
+):
+    """One DAgger round: roll the policy out from each demo's start, label the states it visits with the
+    expert's step from there, and write them (after --steps, the aggregate) for the next round's training.
+
+    Example: taxpose data dagger data/partnet/all.h5 -m runs/pm_bc/model.pt --steps all_steps.h5 -o agg1.h5
+    """
+    import numpy as np
+
+    from taxpose_cli.dataset import Dataset
+    from taxpose_cli.errors import TaxposeError
+    from taxpose_cli.imitation import relabel
+    from taxpose_cli.inference import Predictor
+
+    s = _settings(step_m, step_deg, max_checks, voxel, seed)
+    if out.exists():
+        raise TaxposeError(out, "exists: remove it first")
+    if states < 1:
+        raise TaxposeError("--states", f"{states}; expected ≥ 1")
+    source = Dataset(data)
+    policy = Predictor(model, device, "auto", seed)
+    if policy.cfg.policy.max_steps < 1:
+        raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
+    earlier = Dataset(steps) if steps is not None else None
+    if earlier is not None and earlier.info.task != source.info.task:
+        raise TaxposeError(steps, f"is of task {earlier.info.task}, not {source.info.task}")
+    generator = {"expert": "ompl-se3", "dagger_policy": str(model), "source": str(data),
+                 "aggregated": str(steps) if steps else None, "states": states, **vars(s)}
+    names = source.info.goal_names
+    n_before = len(earlier) if earlier is not None else 0
+
+    def job(i):
+        if i < n_before:  # the aggregate's earlier step demos first, one "input" each
+            return [earlier[i]], []
+        k = i - n_before
+        demo = source[k]
+        goal = policy.goal_index(names[demo.goal] if names and demo.goal >= 0 else None, f"{data} demo {k}")
+        visited = [np.eye(4)]
+        policy.rollout(np.asarray(demo.action_points, np.float64), np.asarray(demo.anchor_points, np.float64), goal,
+                       visited)
+        pick = sorted({int(round(x)) for x in np.linspace(0, len(visited) - 1, min(states, len(visited)))})
+        demos, hows = relabel(demo, [visited[j] for j in pick], s)
+        for d in demos:
+            d.seed = k
+        return demos, hows
+
+    class _Both:  # the inputs of the job: earlier steps, then the rollouts' demos
+        info = source.info
+
+        def __len__(self):
+            return n_before + len(source)
+
+    done = _write(out, _Both(), generator, job, restart)
+    typer.echo(f"wrote {out}: {done['steps']} step demos ({n_before} aggregated; expert: {done['how']})", err=True)

@@ -1,0 +1,174 @@
+"""The end-to-end baselines (App. G.2.4): expert step demos, the step policy, rollouts and DAgger relabels."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+from taxpose_cli.dataset import Dataset, Demo, write_dataset
+from taxpose_cli.imitation import ExpertSettings, _apart, cut_into_steps, straight_line, trajectory_demos
+from taxpose_cli.plugins import register, unregister
+
+TINY_PN = ["goal_flow.sa1_npoint=64", "goal_flow.sa1_radius=0.2", "goal_flow.sa1_nsample=32", "goal_flow.sa1_width=16",
+           "goal_flow.sa2_npoint=16", "goal_flow.sa2_radius=0.4", "goal_flow.sa2_nsample=16", "goal_flow.sa2_width=16",
+           "goal_flow.global_width=32", "goal_flow.fp_width=16", "goal_flow.head_width=16"]
+
+
+@pytest.fixture(autouse=True)
+def _partnet(tmp_path_factory, monkeypatch):
+    import taxpose_partnet
+
+    monkeypatch.setenv("TAXPOSE_PARTNET_OBJECTS", str(tmp_path_factory.getbasetemp() / "pm-objects"))
+    register(taxpose_partnet.plugin)
+    yield
+    unregister("partnet")
+
+
+def _random_pose(rng, angle=1.5, dist=0.6):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) / np.sqrt(3) * rng.uniform(0, angle)).as_matrix()
+    T[:3, 3] = rng.uniform(-dist, dist, 3)
+    return T
+
+
+def test_steps_stay_within_their_limits_and_end_at_the_goal():
+    rng = np.random.default_rng(0)
+    s = ExpertSettings(step_m=0.05, step_deg=10.0)
+    for _ in range(20):
+        c = rng.normal(size=3)
+        A, B = _random_pose(rng), _random_pose(rng)
+        for poses in (straight_line(A, B, c, s),
+                      cut_into_steps(straight_line(A, B, c, ExpertSettings(step_m=0.007, step_deg=1.3)), c, s)):
+            assert np.allclose(poses[0], A) and np.allclose(poses[-1], B)
+            gaps = np.array([_apart(a, b, c) for a, b in zip(poses[:-1], poses[1:])])
+            assert (gaps[:, 0] <= s.step_m + 1e-9).all() and (gaps[:, 1] <= s.step_deg + 1e-9).all()
+            dist, turn = _apart(A, B, c)
+            assert len(poses) - 1 <= np.ceil(max(dist / s.step_m, turn / s.step_deg)) + 2  # not needlessly many
+
+
+def _box_cloud(lo, hi, n, rng):
+    """Points on the surface of an axis-aligned box."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts = rng.uniform(lo, hi, size=(n, 3))
+    axis = rng.integers(0, 3, n)
+    side = rng.integers(0, 2, n)
+    pts[np.arange(n), axis] = np.where(side == 1, hi[axis], lo[axis])
+    return pts
+
+
+def _wall_demo(rng):
+    """A 10 cm cube on a floor at z = 0 that must get past a wall (x = 0.2–0.3) to its goal behind it."""
+    cube = _box_cloud([0.0, -0.05, 0.0], [0.1, 0.05, 0.1], 400, rng) + [-0.05, 0, 0.02]
+    floor = np.column_stack([rng.uniform(-0.6, 0.9, 600), rng.uniform(-0.6, 0.6, 600), np.zeros(600)])
+    wall = _box_cloud([0.2, -0.4, 0.0], [0.3, 0.4, 0.35], 1200, rng)
+    T = np.eye(4)
+    T[:3, 3] = [0.5, 0.0, 0.0]
+    return Demo(cube.astype(np.float32), np.concatenate([wall, floor]).astype(np.float32), action_id="cube",
+                anchor_id="wall", goal=-1, seed=7, transform=T)
+
+
+def test_expert_steps_go_around_the_wall_and_reach_the_goal():
+    from taxpose_cli.imitation import Expert
+
+    rng = np.random.default_rng(1)
+    demo = _wall_demo(rng)
+    s = ExpertSettings(step_m=0.05, step_deg=10.0, voxel=0.02)
+    steps, how = trajectory_demos(demo, s)
+    assert how == "success"
+    expert = Expert(demo.action_points, demo.anchor_points, s)
+    T = np.eye(4)
+    P = demo.action_points.astype(np.float64)
+    c = P.mean(axis=0)
+    for k, d in enumerate(steps):
+        # each state is the start cloud moved by the steps so far, and it is collision-free
+        assert np.allclose(d.action_points, P @ T[:3, :3].T + T[:3, 3], atol=1e-5), k
+        assert not expert.checker.in_collision(T), f"state {k} is in the wall"
+        dist, turn = _apart(np.eye(4), d.transform, T[:3, :3] @ c + T[:3, 3])
+        assert dist <= s.step_m + 1e-6 and turn <= s.step_deg + 1e-6
+        T = d.transform @ T
+    assert np.allclose(T, demo.transform, atol=1e-6)  # the steps compose into the goal
+    assert np.allclose(steps[-1].transform, np.eye(4))  # the last state: stop
+    line = straight_line(np.eye(4), demo.transform, c, s)
+    assert expert.checker.in_collision(line[len(line) // 2])  # the straight way is through the wall
+
+
+def test_overfit_a_step_policy_and_roll_it_out_to_the_goal(tmp_path):
+    """Train the E2E step network through the CLI on one straight trajectory; its rollout reaches the goal."""
+    from taxpose_cli.cli import app
+
+    rng = np.random.default_rng(2)
+    cube = _box_cloud([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05], 96, rng) + [0.0, 0.0, 0.3]
+    anchor = _box_cloud([0.4, -0.2, 0.0], [0.6, 0.2, 0.2], 256, rng)
+    T_goal = np.eye(4)
+    T_goal[:3, 3] = [0.2, 0.1, 0.0]
+    demo = Demo(cube.astype(np.float32), anchor.astype(np.float32), goal=-1, transform=T_goal)
+    s = ExpertSettings(step_m=0.05, step_deg=10.0)
+    poses = straight_line(np.eye(4), T_goal, cube.mean(axis=0), s)
+    from taxpose_cli.imitation import step_demo
+
+    states = [step_demo(demo, A, B @ np.linalg.inv(A)) for A, B in zip(poses[:-1], poses[1:])]
+    states.append(step_demo(demo, poses[-1], np.eye(4)))
+    write_dataset(tmp_path / "steps.h5", states, task="partnet.in", phase="train")
+    write_dataset(tmp_path / "pairs.h5", [demo], task="partnet.in", phase="test", generator={"goal": "in"})
+    run = CliRunner()
+    sets = [x for kv in [*TINY_PN, "train.steps=500", "train.batch_size=6", "train.lr=3e-3", "train.val_every=500",
+                         "train.checkpoint_every=500", "sample.num_points=96", "sample.action_points=96",
+                         "sample.anchor_points=256",
+                         "policy.max_steps=12"] for x in ("--set", kv)]
+    r = run.invoke(app, ["train", str(tmp_path / "steps.h5"), "-o", str(tmp_path / "run"), "--method", "e2e-bc",
+                         "--device", "cpu", "--precision", "fp32", *sets])
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    fit = [x for x in lines if "fit_trans_err_m" in x][-1]
+    assert fit["fit_trans_err_m"] < 0.01 and fit["fit_rot_err_deg"] < 1.0  # its steps are 4.5 cm: learned
+    r = run.invoke(app, ["eval", "partnet", "-m", str(tmp_path / "run" / "model.pt"), "--data",
+                         str(tmp_path / "pairs.h5"), "-o", str(tmp_path / "r.json"), "--method", "e2e-bc",
+                         "--device", "cpu", "--precision", "fp32"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["method"] == "e2e-bc" and res["pairs"] == 1
+    assert res["results"][0]["trans_err_m"] < 0.03  # 22 cm travelled in ~5 steps, ending within 3 cm
+
+
+def test_dagger_relabels_the_states_a_policy_visits(tmp_path):
+    """An untrained step policy stops at once (its first step is the identity): DAgger labels its start with
+    the expert's first step, the same one `data trajectories` gives; --steps aggregates the earlier data."""
+    from taxpose_cli.cli import app
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.model import build_network
+
+    rng = np.random.default_rng(3)
+    demo = _wall_demo(rng)
+    write_dataset(tmp_path / "demos.h5", [demo], task="partnet.in", phase="train")
+    run = CliRunner()
+    r = run.invoke(app, ["data", "trajectories", str(tmp_path / "demos.h5"), "-o", str(tmp_path / "steps.h5")])
+    assert r.exit_code == 0, r.output
+    steps = list(Dataset(tmp_path / "steps.h5"))
+    assert len(steps) >= 8 and all(d.seed == 0 for d in steps)
+    overrides = {"model.method": "e2e", "policy.max_steps": 5, "policy.label": "e2e-dagger",
+                 "sample.num_points": 96, "sample.action_points": 96, "sample.anchor_points": 256,
+                 **dict(kv.split("=") for kv in TINY_PN)}
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "policy.pt", {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
+                                             "model": build_network(cfg).state_dict(), "step": 0})
+    r = run.invoke(app, ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"),
+                         "--steps", str(tmp_path / "steps.h5"), "-o", str(tmp_path / "agg.h5"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    agg = list(Dataset(tmp_path / "agg.h5"))
+    assert len(agg) == len(steps) + 2  # the earlier steps, then the start and the one (identity) step's state
+    for a, b in zip(agg, steps):
+        assert np.array_equal(a.action_points, b.action_points) and np.array_equal(a.transform, b.transform)
+    relabelled = agg[len(steps):]
+    for d in relabelled:
+        assert np.allclose(d.action_points, demo.action_points, atol=1e-6)  # the policy never moved it
+        assert np.allclose(d.transform, steps[0].transform, atol=1e-9)  # the expert's first step from the start
+    r = run.invoke(app, ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"),
+                         "-o", str(tmp_path / "agg.h5")])
+    assert r.exit_code != 0 and "exists" in r.output
