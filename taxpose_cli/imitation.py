@@ -132,14 +132,34 @@ class Expert:
         planner's "success", else its failure status (then a straight line)."""
         from taxpose_cli.planning.planner import PlanSettings, plan_path
 
-        rel = goal @ np.linalg.inv(W)  # the goal seen from W
-        moved = self.P_a @ W[:3, :3].T + W[:3, 3]
-        result = plan_path(_From(self.checker, W), moved, self.P_b, rel,
+        # a start or goal that touches the reconstructed anchor (an object resting in a cavity, on a surface)
+        # is entered and left straight up: the path is planned between the nearest free poses above them
+        W_free, goal_free = self.lifted(W), self.lifted(goal)
+        if W_free is None or goal_free is None:
+            return straight_line(W, goal, self.c, self.s), "no_free_pose"
+        rel = goal_free @ np.linalg.inv(W_free)  # the goal seen from the start
+        moved = self.P_a @ W_free[:3, :3].T + W_free[:3, 3]
+        result = plan_path(_From(self.checker, W_free), moved, self.P_b, rel,
                            PlanSettings(seed=self.s.seed, max_checks=self.s.max_checks))
-        if result.status == "success":
-            dense = [T @ W for T in result.poses]
-            return cut_into_steps(dense, self.c, self.s), "success"
-        return straight_line(W, goal, self.c, self.s), result.status
+        if result.status != "success":
+            return straight_line(W, goal, self.c, self.s), result.status
+        path = cut_into_steps([T @ W_free for T in result.poses], self.c, self.s)
+        up = straight_line(W, W_free, self.c, self.s)[:-1] if W_free is not W else []
+        down = straight_line(goal_free, goal, self.c, self.s)[1:] if goal_free is not goal else []
+        how = "success" if W_free is W and goal_free is goal else "success_lifted"
+        return [*up, *path, *down], how
+
+    def lifted(self, T: np.ndarray, most: float = 0.15, step: float = 0.01) -> np.ndarray | None:
+        """T if the action there is free, else T raised by the least multiple of ``step`` (up to ``most``) that
+        frees it; None if none does."""
+        if not self.checker.in_collision(T):
+            return T
+        for k in range(1, int(round(most / step)) + 1):
+            up = T.copy()
+            up[2, 3] += k * step
+            if not self.checker.in_collision(up):
+                return up
+        return None
 
     def first_step(self, W: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, str]:
         """The expert's step (4, 4, applied to the cloud at W) from pose W toward ``goal``."""

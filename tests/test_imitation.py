@@ -172,3 +172,25 @@ def test_dagger_relabels_the_states_a_policy_visits(tmp_path):
     r = run.invoke(app, ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"),
                          "-o", str(tmp_path / "agg.h5")])
     assert r.exit_code != 0 and "exists" in r.output
+
+
+def test_a_goal_resting_on_a_surface_is_reached_from_straight_above():
+    from taxpose_cli.imitation import Expert
+
+    rng = np.random.default_rng(4)
+    demo = _wall_demo(rng)
+    T = demo.transform.copy()
+    T[2, 3] = -0.02 - 0.005  # the cube's bottom 5 mm into the floor: the goal is in collision as reconstructed
+    demo.transform = T
+    s = ExpertSettings()
+    expert = Expert(demo.action_points, demo.anchor_points, s)
+    assert expert.checker.in_collision(T)
+    steps, how = trajectory_demos(demo, s)
+    assert how == "success_lifted"
+    poses = [np.eye(4)]
+    for d in steps[:-1]:
+        poses.append(d.transform @ poses[-1])
+    assert np.allclose(poses[-1], T, atol=1e-6)  # it ends exactly at the goal
+    assert not expert.checker.in_collision(poses[-2])  # the last state before it is free ...
+    drop = poses[-1][:3, 3] - poses[-2][:3, 3]
+    assert drop[2] < 0 and np.linalg.norm(drop[:2]) < 1e-6  # ... and straight above it

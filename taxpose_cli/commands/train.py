@@ -23,7 +23,7 @@ class Method(str, Enum):
 # (`taxpose data trajectories`, `taxpose data dagger`); E2E BC and DAgger share their network, Trajectory Flow
 # is Goal Flow's network predicting each step's flow
 STEP_METHODS = {"e2e_bc": "e2e", "e2e_dagger": "e2e", "traj_flow": "goal_flow"}
-ROLLOUT_STEPS = 30  # policy.max_steps unless set: 30 steps of ≤ 5 cm cross 1.5 m
+ROLLOUT_STEPS = 60  # policy.max_steps unless set: the expert's PartNet paths take 15 – 75 steps of ≤ 5 cm, 10°
 # no weight decay for them: a step's loss is tiny (a few cm, squared in m²), and Adam's L2 term, whose size does
 # not scale with it, then outweighs the loss's gradient and pulls every step to the mean step
 STEP_DEFAULTS = {"train.weight_decay": 0.0}
