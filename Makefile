@@ -223,8 +223,9 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 	$(PN_STOP) $(call resume,runs/partnet_goal_flow)
 # The end-to-end baselines (App. G.2.4) on the expert's step demos of the same pairs (`taxpose data
 # trajectories`: OMPL paths cut into steps of <= 5 cm and 10 deg): E2E BC trained on them; E2E DAgger and
-# Trajectory Flow one DAgger round further (the first policy rolled out from every training start, 8 visited
-# states each labelled with the expert's step from there, aggregated with the steps), each stopped as above.
+# Trajectory Flow one DAgger round further (the first policy rolled out from PN_DAGGER_DEMOS of the training
+# starts, evenly spread, PN_DAGGER_STATES visited states each labelled with the expert's step from there,
+# aggregated with the steps: the expert's plans are the round's cost), each stopped as above.
 data/partnet/%_steps.h5: data/partnet/%.h5
 	taxpose data trajectories $< -o $@
 PN_STEP_VAL = --val data/partnet/all_val_steps.h5
@@ -234,8 +235,11 @@ runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_ste
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_traj_flow0 --method traj-flow $(PN_SET) $(PN_STOP) \
 	$(call resume,runs/partnet_traj_flow0)
+PN_DAGGER_DEMOS ?= 250
+PN_DAGGER_STATES ?= 4
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
-	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@
+	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@ \
+	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES)
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
 	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_e2e_dagger --method e2e-dagger $(PN_SET) $(PN_STOP) \
 	$(call resume,runs/partnet_e2e_dagger)

@@ -100,6 +100,8 @@ def dagger(
     steps: Optional[Path] = typer.Option(None, "--steps", help="Step demos to aggregate with (the earlier rounds'); "
                                                               "they are copied into OUT first."),
     states: int = typer.Option(8, "--states", help="Visited states relabelled per rollout (evenly spread)."),
+    demos: int = typer.Option(0, "--demos", help="Roll out from this many of the demos, evenly spread (0: all); "
+                                                 "the expert plans once per relabelled state, the round's cost."),
     step_m: float = typer.Option(0.05, "--step-m", help="Most centroid travel of one expert step (m)."),
     step_deg: float = typer.Option(10.0, "--step-deg", help="Most rotation of one expert step (degrees)."),
     max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
@@ -125,7 +127,12 @@ def dagger(
         raise TaxposeError(out, "exists: remove it first")
     if states < 1:
         raise TaxposeError("--states", f"{states}; expected ≥ 1")
+    if demos < 0:
+        raise TaxposeError("--demos", f"{demos}; expected ≥ 0 (0: all)")
     source = Dataset(data)
+    starts = list(range(len(source)))
+    if 0 < demos < len(source):
+        starts = sorted({int(round(x)) for x in np.linspace(0, len(source) - 1, demos)})
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
@@ -133,14 +140,14 @@ def dagger(
     if earlier is not None and earlier.info.task != source.info.task:
         raise TaxposeError(steps, f"is of task {earlier.info.task}, not {source.info.task}")
     generator = {"expert": "ompl-se3", "dagger_policy": str(model), "source": str(data),
-                 "aggregated": str(steps) if steps else None, "states": states, **vars(s)}
+                 "aggregated": str(steps) if steps else None, "states": states, "demos": len(starts), **vars(s)}
     names = source.info.goal_names
     n_before = len(earlier) if earlier is not None else 0
 
     def job(i):
         if i < n_before:  # the aggregate's earlier step demos first, one "input" each
             return [earlier[i]], []
-        k = i - n_before
+        k = starts[i - n_before]
         demo = source[k]
         goal = policy.goal_index(names[demo.goal] if names and demo.goal >= 0 else None, f"{data} demo {k}")
         visited = [np.eye(4)]
@@ -156,7 +163,7 @@ def dagger(
         info = source.info
 
         def __len__(self):
-            return n_before + len(source)
+            return n_before + len(starts)
 
     done = _write(out, _Both(), generator, job, restart)
     typer.echo(f"wrote {out}: {done['steps']} step demos ({n_before} aggregated; expert: {done['how']})", err=True)
