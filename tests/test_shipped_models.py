@@ -15,7 +15,7 @@ from taxpose_cli import se3
 from taxpose_cli.checkpoint import load_checkpoint, models_dir, shipped_model
 from taxpose_cli.inference import Predictor
 
-TASKS = ("ndf.mug_grasp", "ndf.mug_place")
+TASKS = ("ndf.mug_grasp", "ndf.mug_place", "partnet.gc")
 
 
 @pytest.fixture(autouse=True)
@@ -71,3 +71,30 @@ def test_the_shipped_place_model_puts_a_moved_unseen_mug_back_on_the_peg(tmp_pat
         back = se3.transform_points(T_pred, torch.as_tensor(moved))  # where the prediction puts the mug
         drift.append(float((back - action).norm(dim=-1).mean()))  # mean point distance from its demo place
     assert np.median(rot) < 25.0 and np.median(drift) < 0.04, (rot, drift)
+
+
+def test_eval_partnet_runs_the_shipped_goal_conditioned_model(tmp_path_factory, monkeypatch, tmp_path):
+    """`taxpose eval partnet --goal in` with no model flag scores the shipped GC model on pairs it makes."""
+    import json
+
+    from typer.testing import CliRunner
+
+    import taxpose_partnet
+    from taxpose_cli.cli import app
+    from taxpose_cli.plugins import register, unregister
+
+    monkeypatch.setenv("TAXPOSE_PARTNET_OBJECTS", str(tmp_path_factory.getbasetemp() / "pm-objects"))
+    register(taxpose_partnet.plugin)
+    runs = {}
+    try:
+        for name, flags in (("default", []), ("explicit", ["-m", str(shipped_model("partnet.gc"))])):
+            r = CliRunner().invoke(app, ["eval", "partnet", "--goal", "in", "--trials", "2", "-o",
+                                         str(tmp_path / f"{name}.json"), "--device", "cpu", *flags])
+            assert r.exit_code == 0, r.output
+            runs[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    finally:
+        unregister("partnet")
+    res = runs["default"]
+    assert res["model"]["path"].endswith("partnet_gc.pt") and res["model"]["task"] == "partnet.gc"
+    assert res["pairs"] == 2 and set(res["per_goal"]) == {"in"}
+    assert [r["transform"] for r in res["results"]] == [r["transform"] for r in runs["explicit"]["results"]]
