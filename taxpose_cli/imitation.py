@@ -117,8 +117,7 @@ class Expert:
     pose of the action to its goal."""
 
     def __init__(self, action_points: np.ndarray, anchor_points: np.ndarray, settings: ExpertSettings):
-        from taxpose_cli.commands.plan import scene_meshes
-        from taxpose_cli.planning.collision import CollisionChecker
+        from taxpose_cli.planning.collision import CollisionChecker, scene_meshes
 
         self.P_a = np.asarray(action_points, dtype=np.float64)
         self.P_b = np.asarray(anchor_points, dtype=np.float64)

@@ -173,6 +173,8 @@ def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect"
     from taxpose_cli.planning.planner import resolve_planner
 
     planner = resolve_planner(planner)[0]
+    from taxpose_cli.planning.collision import scene_meshes
+
     rec_a, rec_b, table_z, support_z = scene_meshes(pts_a, pts_b, voxel, support_z, support)
     kin = panda_client(arm["base"])
     try:
@@ -284,6 +286,8 @@ def run_plan(pts_a, pts_b, T_goal, *, planner: str = "RRTConnect", seed: int = 0
 
     planner = resolve_planner(planner)[0]  # an unknown name fails before the meshing
     settings = PlanSettings(planner=planner, seed=seed, max_checks=max_checks, simplify_checks=simplify_checks)
+    from taxpose_cli.planning.collision import scene_meshes
+
     rec_a, rec_b, table_z, support_z = scene_meshes(pts_a, pts_b, voxel, support_z, support)
     checker = CollisionChecker(rec_b, rec_a, table_z)
     result = plan_path(checker, pts_a, pts_b, T_goal, settings)
@@ -302,21 +306,6 @@ def run_plan(pts_a, pts_b, T_goal, *, planner: str = "RRTConnect", seed: int = 0
         "taxpose_version": __version__,
     }
     return record, result, (checker, rec_a, rec_b)
-
-
-def scene_meshes(pts_a, pts_b, voxel: float, support_z: float | None, support: bool):
-    """The action's and anchor's reconstructions and the table plane's height (None without ``support``):
-    (rec_a, rec_b, table_z, support_z), the support at the lowest point of both clouds by default."""
-    from taxpose_cli.planning.collision import table_height
-    from taxpose_cli.planning.meshing import reconstruct
-
-    rec_a = reconstruct(pts_a, voxel, where="action cloud")
-    rec_b = reconstruct(pts_b, voxel, where="anchor cloud")
-    table_z = None
-    if support:
-        support_z = float(min(pts_a[:, 2].min(), pts_b[:, 2].min())) if support_z is None else float(support_z)
-        table_z = table_height([pts_a, pts_b], [rec_a, rec_b], support_z)
-    return rec_a, rec_b, table_z, support_z
 
 
 def write_json(out: str, record: dict) -> None:

@@ -174,3 +174,17 @@ class CollisionChecker:
         depth = max(depth, -float(self.anchor.signed_distance(moved).min()))
         depth = max(depth, -float(self.action.signed_distance(apply_transform(_invert(T), self._anchor_verts)).min()))
         return max(depth, 0.0)
+
+
+def scene_meshes(pts_a, pts_b, voxel: float, support_z: float | None, support: bool):
+    """The action's and anchor's reconstructions and the table plane's height (None without ``support``):
+    (rec_a, rec_b, table_z, support_z), the support at the lowest point of both clouds by default."""
+    from taxpose_cli.planning.meshing import reconstruct
+
+    rec_a = reconstruct(pts_a, voxel, where="action cloud")
+    rec_b = reconstruct(pts_b, voxel, where="anchor cloud")
+    table_z = None
+    if support:
+        support_z = float(min(pts_a[:, 2].min(), pts_b[:, 2].min())) if support_z is None else float(support_z)
+        table_z = table_height([pts_a, pts_b], [rec_a, rec_b], support_z)
+    return rec_a, rec_b, table_z, support_z
