@@ -194,3 +194,36 @@ def test_a_goal_resting_on_a_surface_is_reached_from_straight_above():
     assert not expert.checker.in_collision(poses[-2])  # the last state before it is free ...
     drop = poses[-1][:3, 3] - poses[-2][:3, 3]
     assert drop[2] < 0 and np.linalg.norm(drop[:2]) < 1e-6  # ... and straight above it
+
+
+def test_a_killed_trajectories_run_resumes_to_the_same_file(tmp_path, monkeypatch):
+    """Killed part-way through a demo's steps, `data trajectories` resumes: the same steps, none twice."""
+    from taxpose_cli.cli import app
+    from taxpose_cli.dataset import DatasetWriter
+
+    rng = np.random.default_rng(5)
+    write_dataset(tmp_path / "demos.h5", [_wall_demo(rng), _wall_demo(rng)], task="partnet.in", phase="train")
+    run = CliRunner()
+    args = ["data", "trajectories", str(tmp_path / "demos.h5"), "-o"]
+    assert run.invoke(app, [*args, str(tmp_path / "full.h5")]).exit_code == 0
+    full = list(Dataset(tmp_path / "full.h5"))
+    n0 = sum(d.seed == 0 for d in full)
+    assert 0 < n0 < len(full) - 3
+
+    append = DatasetWriter.append
+
+    def dying(self, demo):  # the run dies with 3 of demo 1's steps on disk
+        if len(self) == n0 + 3:
+            raise KeyboardInterrupt
+        append(self, demo)
+
+    monkeypatch.setattr(DatasetWriter, "append", dying)
+    assert run.invoke(app, [*args, str(tmp_path / "out.h5")]).exit_code != 0
+    assert not (tmp_path / "out.h5").exists()
+    monkeypatch.setattr(DatasetWriter, "append", append)
+    r = run.invoke(app, [*args, str(tmp_path / "out.h5")])
+    assert r.exit_code == 0, r.output
+    again = list(Dataset(tmp_path / "out.h5"))
+    assert len(again) == len(full)
+    for a, b in zip(again, full):
+        assert np.array_equal(a.action_points, b.action_points) and np.array_equal(a.transform, b.transform)
