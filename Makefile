@@ -187,8 +187,8 @@ results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model
 
 # PartNet-Mobility (Table 9): 1000 training pairs over the seen instances and every well-defined goal,
 # 100 validation pairs on the seen instances (another seed: no test instance), 280 test pairs on the unseen
-# ones (whose furniture designs no seen instance has); the reference's one random camera per sample and a goal
-# site drawn per demo (the generator's defaults). TAX-Pose GC at the budget settings below (batch 8, 1024
+# ones (whose furniture designs no seen instance has); the reference's one random camera per sample and one
+# labelled goal site per instance and goal (the generator's defaults). TAX-Pose GC at the budget settings below (batch 8, 1024
 # anchor points instead of 16 and 1800), validated every 100 steps and stopped when PN_PATIENCE validations
 # in a row bring no better one (model.pt: the best), at most PN_MAX_STEPS; its int8 copy is the shipped
 # data/models/partnet_gc.pt. A TAX-Pose model per goal on 250 pairs of its goal, the Goal Flow baseline on
@@ -197,7 +197,9 @@ PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 \
 	--set train.checkpoint_every=100 --set train.val_every=100 --set train.val_samples=16
 PN_PATIENCE ?= 5
 PN_MAX_STEPS ?= 3000
-PN_STOP = --patience $(PN_PATIENCE) --set train.steps=$(PN_MAX_STEPS)
+PN_MAX_MINUTES ?=
+PN_STOP = --patience $(PN_PATIENCE) --set train.steps=$(PN_MAX_STEPS) \
+	$(if $(PN_MAX_MINUTES),--max-minutes $(PN_MAX_MINUTES),)
 PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \

@@ -106,11 +106,14 @@ def _goal_base(demo):
     return cands[int(np.argmin(err))]
 
 
-def test_goal_sites_vary_within_their_region():
+@pytest.mark.parametrize("site", ["random", "labelled"])
+def test_goal_sites_vary_within_their_region(site):
+    """random: demos of one instance put the action at different places of the cavity; labelled (the default):
+    every demo of an instance puts it on that instance's one labelled site, off the middle one."""
     from taxpose_partnet.demos import DemoMaker, Settings
 
     maker = DemoMaker(Settings(goal="in", split="train", n=14, seed=3, categories=("microwave",), cameras=1,
-                               width=120, height=90, anchor_yaw_deg=0.0))
+                               width=120, height=90, anchor_yaw_deg=0.0, site=site))
     try:
         by_pair: dict = {}
         for i in range(4):  # two demos of each of two instances (14 demos are dealt two per instance)
@@ -128,9 +131,18 @@ def test_goal_sites_vary_within_their_region():
                 assert np.all(centre[:2] > lo[:2]) and np.all(centre[:2] < hi[:2]), f"demo {i}: not in the cavity"
             finally:
                 scene.remove(body)
-            by_pair.setdefault(inst, []).append(b)
-        spread = [np.ptp(np.array(v)[:, :2], axis=0).max() for v in by_pair.values() if len(v) > 1]
-        assert spread and max(spread) > 0.02  # demos of one instance put the action at different places
+            by_pair.setdefault(inst, []).append(centre[:2])
+            if site == "labelled":
+                nominal = maker.sites(inst)["in"]
+                label = nominal.label(maker.library.get(inst).key)
+                assert np.allclose(centre[:2], label.support[:2], atol=2e-3), f"demo {i}: not on its label"
+                assert np.linalg.norm(label.support[:2] - nominal.support[:2]) > 1e-3
+        spread = [np.ptp(np.array(v), axis=0).max() for v in by_pair.values() if len(v) > 1]
+        assert spread
+        if site == "random":
+            assert max(spread) > 0.02  # demos of one instance put the action at different places
+        else:
+            assert max(spread) < 2e-3  # one label per instance
     finally:
         maker.close()
 

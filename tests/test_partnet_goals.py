@@ -164,6 +164,34 @@ def test_drawn_sites_stay_in_their_region(scene_lib, category):
         assert any(p is not None for p in placed), f"{inst_id} {goal}: no drawn site takes a small block"
 
 
+def test_labelled_sites_are_one_per_instance_near_the_middle(scene_lib):
+    """``--site labelled``: the label depends on the instance's key and goal only, differs from instance to
+    instance by a labeller's scatter of a few cm about the middle site, and stays in the region."""
+    from taxpose_partnet.goals import LABEL_SPREAD
+
+    scene, lib = scene_lib
+    offsets = []
+    for inst_id in furniture.instance_ids("microwave", "train")[:3] + furniture.instance_ids("oven", "train")[:3]:
+        inst = lib.get(inst_id)
+        scene.load_anchor(inst)
+        for goal, site in find_sites(scene).items():
+            if site is None:
+                continue
+            a, b = site.label(inst.key), site.label(inst.key)
+            assert np.array_equal(a.support, b.support) and a.ceiling == b.ceiling
+            assert not np.array_equal(a.support, site.label(inst.key + "x").support), f"{inst_id} {goal}"
+            lo, hi = site.region[:, :2].min(axis=0), site.region[:, :2].max(axis=0)
+            assert np.all(a.support[:2] >= lo) and np.all(a.support[:2] <= hi), f"{inst_id} {goal}"
+            assert np.any(np.isclose(site.region[:, 2], a.support[2])), f"{inst_id} {goal}: not on a region floor"
+            offsets.append(np.linalg.norm(a.support[:2] - site.support[:2]))
+            assert site.label(inst.key, spread=0.0) is site
+    offsets = np.array(offsets)
+    assert len(offsets) >= 20
+    assert (offsets > 1e-6).mean() > 0.8, "most labels move off the middle site"
+    assert 0.3 * LABEL_SPREAD < offsets.mean() < 2.5 * LABEL_SPREAD, offsets.mean()
+    assert offsets.max() < 5 * LABEL_SPREAD
+
+
 def test_fits_refuses_a_footprint_hanging_over_an_edge(scene_lib):
     scene, lib = scene_lib
     scene.load_anchor(lib.get("oven_000"))

@@ -22,6 +22,7 @@ import numpy as np
 from taxpose_partnet.action_objects import ACTION_OBJECTS
 from taxpose_partnet.goals import DEFINED, GOALS
 
+SITE_MODELS = ("labelled", "random", "nominal")
 START_LO = np.array([-1.0, -1.4, 0.1])  # random start box of the action (the reference's)
 START_HI = np.array([0.5, 1.4, 0.2])
 
@@ -41,7 +42,8 @@ class Settings:
     cameras: int = 4  # cameras of the arc model
     width: int = 640  # the reference's 640 × 480
     height: int = 480
-    site: str = "random"  # random: each demo's goal site drawn from the goal's region; nominal: one per instance
+    site: str = "labelled"  # labelled: one site per instance and goal near the region's middle (a labeller's
+    # scatter, goals.LABEL_SPREAD); random: each demo's site drawn anywhere in the region; nominal: the middle one
     anchor_yaw_deg: float = 22.5  # |yaw| bound of the anchor and its goal; 0: none
     action_cloud: str = "full"  # full: the object's whole cloud (the reference); rendered: what the cameras see
     action_points: int = 200
@@ -59,8 +61,8 @@ class Settings:
 
         if self.camera not in CAMERA_MODELS:
             raise TaxposeError("--camera", f"{self.camera!r}; expected one of {', '.join(CAMERA_MODELS)}")
-        if self.site not in ("random", "nominal"):
-            raise TaxposeError("--site", f"{self.site!r}; expected random or nominal")
+        if self.site not in SITE_MODELS:
+            raise TaxposeError("--site", f"{self.site!r}; expected one of {', '.join(SITE_MODELS)}")
         if self.action_cloud not in ("full", "rendered"):
             raise TaxposeError("--action-cloud", f"{self.action_cloud!r}; expected full or rendered")
         bad = [a for a in self.actions if a not in ACTION_OBJECTS]
@@ -153,12 +155,13 @@ class DemoMaker:
         site = self.sites(inst_id)[goal]
         scene = self.scene
         anchor = scene.load_anchor(self.instance(inst_id))  # at yaw 0
+        labelled = [site.label(self.instance(inst_id).key)] if s.site == "labelled" else []
         # the reference re-draws the scale until the object fits the goal; then other objects, then the smallest
         tries = [(a, None) for a in [str(rng.choice(list(s.actions))) for _ in range(5)] for _ in range(8)]
         tries += [(a, ACTION_OBJECTS[a].scale[0]) for a in s.actions]
         for name, scale in tries:
             scale = ACTION_OBJECTS[name].random_scale(rng) if scale is None else scale
-            drawn = [site.draw(rng) for _ in range(3)] if s.site == "random" else []
+            drawn = [site.draw(rng) for _ in range(3)] if s.site == "random" else labelled
             for where in drawn + [site]:  # the nominal site last
                 g = fits(scene, where, name, scale)
                 if g is not None:

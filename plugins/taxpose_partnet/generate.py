@@ -34,6 +34,7 @@ class CameraModel(str, Enum):
 
 
 class SiteModel(str, Enum):
+    labelled = "labelled"
     random = "random"
     nominal = "nominal"
 
@@ -66,10 +67,12 @@ def generate(
                                             "±70° arc (this project's earlier, far more complete view)."),
     cameras: int = typer.Option(4, "--cameras", help="Cameras of the arc model."),
     image_size: str = image_size_option("640x480"),
-    site: SiteModel = typer.Option(SiteModel.random, "--site",
-                                   help="random: each demo's goal drawn anywhere in the goal's region (the free "
-                                        "cavity floor, the top surface, beside the object); nominal: one fixed "
-                                        "site per instance and goal (the earlier rule)."),
+    site: SiteModel = typer.Option(SiteModel.labelled, "--site",
+                                   help="labelled: one site per instance and goal, as the reference's hand labels: "
+                                        "the region's middle moved by a labeller's scatter (3 cm per axis), drawn "
+                                        "from the instance's key; random: each demo's goal drawn anywhere in the "
+                                        "goal's region (the free cavity floor, the top surface, beside the "
+                                        "object); nominal: the region's middle (the earlier rule)."),
     anchor_yaw: float = typer.Option(22.5, "--anchor-yaw", help="Max |yaw| (degrees) of the anchor and its goal; 0: none."),
     action_cloud: ActionCloud = typer.Option(ActionCloud.full, "--action-cloud",
                                              help="full: the object's whole cloud (as the reference); "

@@ -17,9 +17,13 @@ models, with the chosen part opened:
   SIDE_OFFSET beyond it, level with the body's centre in x; the region spans the middle half of the body's
   depth and 0 – 10 cm further out.
 
-A demo draws its site from the goal's region (``GoalSite.draw``), so the label varies within the
-semantically right region per instance; ``fits`` then requires the action to be collision-free there and, for
-"in" and "on", its whole footprint to stand on the anchor.
+Where a demo's goal goes within that region is the label, and the reference's labels are one hand-picked site per
+instance and goal. By default (``GoalSite.label``) each instance and goal gets one labelled site, the one nearest
+the region's middle moved by a labeller's scatter (Gaussian, ``LABEL_SPREAD`` per horizontal axis), drawn once
+from the instance's key: the same for every demo and every dataset of that instance, different from instance to
+instance, and not a function of the geometry alone. ``GoalSite.draw`` instead draws a site anywhere in the
+region for each demo (``--site random``), a label no model can predict from the clouds. ``fits`` then requires
+the action to be collision-free there and, for "in" and "on", its whole footprint to stand on the anchor.
 
 Which (category, goal) pairs are defined follows App. F.2.1 and the reference: a door that hides a side by
 its handedness (fridge right, safe, washing machine sides) or a top too tall to see (table) is left out.
@@ -29,6 +33,7 @@ mode, redraws the camera up to 20 times and drops the scene when the object stay
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +44,7 @@ DEFINED = {"microwave": ("in", "on", "left", "right"), "dishwasher": ("in", "on"
            "washingmachine": ("in", "on"), "safe": ("in", "on"), "drawer": ("in", "on", "left", "right")}
 SIDE_OFFSET = 0.25  # m beyond the object's side: the largest action half-width (0.18 m) plus 5 cm
 CLEARANCE = 0.002  # m left between a placed action object and the surface under it
+LABEL_SPREAD = 0.03  # m per horizontal axis: a labeller's scatter about the middle of the goal's region
 
 
 @dataclass
@@ -54,6 +60,29 @@ class GoalSite:
             return self
         x, y, z, ceiling = self.region[int(rng.integers(len(self.region)))]
         return GoalSite(self.goal, np.array([x, y, z]), float(ceiling), None)
+
+    def label(self, key: str, spread: float = LABEL_SPREAD) -> "GoalSite":
+        """The labelled site of instance ``key``: this (middle) site moved horizontally by a Gaussian scatter of
+        ``spread`` per axis, drawn from the instance's key and the goal alone (the same label in every demo and
+        dataset), redrawn until it lies within the region's horizontal bounds and one grid step of one of its sites,
+        whose floor and ceiling it takes (this site after 50 draws)."""
+        if self.region is None or len(self.region) == 0 or spread <= 0:
+            return self
+        rng = np.random.default_rng(np.random.SeedSequence([zlib.crc32(key.encode()), GOALS.index(self.goal)]))
+        pts = self.region[:, :3]
+        gaps = np.linalg.norm(pts[:, None, :2] - pts[None, :, :2], axis=-1)
+        gaps[gaps < 1e-6] = np.inf
+        step = float(gaps.min()) if np.isfinite(gaps).any() else spread
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        for _ in range(50):
+            xy = self.support[:2] + rng.normal(0.0, spread, 2)
+            if np.any(xy < lo) or np.any(xy > hi):
+                continue
+            d = np.linalg.norm(pts - [xy[0], xy[1], self.support[2]], axis=1)
+            j = int(np.argmin(d))
+            if d[j] <= step:
+                return GoalSite(self.goal, np.array([xy[0], xy[1], pts[j, 2]]), float(self.region[j, 3]), None)
+        return self
 
 
 def find_sites(scene, goals=GOALS, grid: int = 12, check_visible: bool = True) -> dict[str, GoalSite | None]:
