@@ -166,41 +166,52 @@ class FeaturePropagation(nn.Module):
         return self.mlp(h.transpose(1, 2)).transpose(1, 2)
 
 
+def set_abstractions(c: "GoalFlowConfig") -> tuple[SetAbstraction, SetAbstraction, SetAbstraction]:
+    """The three PointNet++ set-abstraction levels (the last one global) shared by Goal Flow and the step
+    policies, on the joint cloud with its per-point input features (:func:`point_features`)."""
+    f_in = 1 + c.num_goals  # is_action flag + goal code
+    w1, w2, wg = c.sa1_width, c.sa2_width, c.global_width
+    return (SetAbstraction(c.sa1_npoint, c.sa1_radius, c.sa1_nsample, f_in, [w1 // 2, w1 // 2, w1]),
+            SetAbstraction(c.sa2_npoint, c.sa2_radius, c.sa2_nsample, w1, [w2 // 2, w2 // 2, w2]),
+            SetAbstraction(None, 0.0, 0, w2, [wg // 4, wg // 2, wg]))
+
+
+def point_features(num_goals: int, P_a: torch.Tensor, P_b: torch.Tensor, goal) -> torch.Tensor:
+    """Per-point input features (B, N+M, 1 + num_goals) of the joint cloud [P_a; P_b]: 1 on action points, 0 on
+    anchor points, then the goal's one-hot code (goal-conditioned models only; ``goal`` (B,) indices)."""
+    B, N, _ = P_a.shape
+    M = P_b.shape[1]
+    flag = torch.cat([P_a.new_ones(B, N, 1), P_a.new_zeros(B, M, 1)], dim=1)  # (B, N+M, 1)
+    if num_goals == 0:
+        return flag
+    if goal is None:
+        raise ValueError("this model is goal-conditioned: pass a goal index per pair")
+    goal = torch.as_tensor(goal, device=P_a.device).long().reshape(-1).expand(B)
+    if (goal < 0).any() or (goal >= num_goals).any():
+        raise ValueError(f"goal index out of range for {num_goals} goals")
+    code = nn.functional.one_hot(goal, num_goals).to(P_a.dtype)  # (B, G)
+    return torch.cat([flag, code.unsqueeze(1).expand(B, N + M, -1)], dim=-1)
+
+
 class GoalFlow(nn.Module):
     def __init__(self, cfg: GoalFlowConfig | None = None):
         super().__init__()
         self.cfg = c = cfg or GoalFlowConfig()
         f_in = 1 + c.num_goals  # is_action flag + goal code
         w1, w2, wg, wf = c.sa1_width, c.sa2_width, c.global_width, c.fp_width
-        self.sa1 = SetAbstraction(c.sa1_npoint, c.sa1_radius, c.sa1_nsample, f_in, [w1 // 2, w1 // 2, w1])
-        self.sa2 = SetAbstraction(c.sa2_npoint, c.sa2_radius, c.sa2_nsample, w1, [w2 // 2, w2 // 2, w2])
-        self.sa3 = SetAbstraction(None, 0.0, 0, w2, [wg // 4, wg // 2, wg])
+        self.sa1, self.sa2, self.sa3 = set_abstractions(c)
         self.fp3 = FeaturePropagation(w2 + wg, [wf, wf])
         self.fp2 = FeaturePropagation(w1 + wf, [wf, wf // 2])
         self.fp1 = FeaturePropagation(3 + f_in + wf // 2, [wf // 2, wf // 2, wf // 2])
         self.head = nn.Sequential(nn.Conv1d(wf // 2, c.head_width, 1, bias=False), _norm(c.head_width),
                                   nn.ReLU(inplace=True), nn.Conv1d(c.head_width, 3, 1))
 
-    def _features(self, P_a: torch.Tensor, P_b: torch.Tensor, goal) -> torch.Tensor:
-        B, N, _ = P_a.shape
-        M = P_b.shape[1]
-        flag = torch.cat([P_a.new_ones(B, N, 1), P_a.new_zeros(B, M, 1)], dim=1)  # (B, N+M, 1)
-        if self.cfg.num_goals == 0:
-            return flag
-        if goal is None:
-            raise ValueError("this model is goal-conditioned: pass a goal index per pair")
-        goal = torch.as_tensor(goal, device=P_a.device).long().reshape(-1).expand(B)
-        if (goal < 0).any() or (goal >= self.cfg.num_goals).any():
-            raise ValueError(f"goal index out of range for {self.cfg.num_goals} goals")
-        code = nn.functional.one_hot(goal, self.cfg.num_goals).to(P_a.dtype)  # (B, G)
-        return torch.cat([flag, code.unsqueeze(1).expand(B, N + M, -1)], dim=-1)
-
     def flow(self, P_a: torch.Tensor, P_b: torch.Tensor, goal=None) -> torch.Tensor:
         """Per-point flow (B, N, 3) of the action points (translation-invariant)."""
         N = P_a.shape[1]
         c = P_a.mean(dim=1, keepdim=True)
         xyz = torch.cat([P_a, P_b], dim=1) - c  # (B, N+M, 3)
-        feat = self._features(P_a, P_b, goal)
+        feat = point_features(self.cfg.num_goals, P_a, P_b, goal)
         xyz1, f1 = self.sa1(xyz, feat)  # (B, S1, 3), (B, S1, w1)
         xyz2, f2 = self.sa2(xyz1, f1)  # (B, S2, 3), (B, S2, w2)
         xyz3, f3 = self.sa3(xyz2, f2)  # (B, 1, 3), (B, 1, wg)

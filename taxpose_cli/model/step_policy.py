@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from taxpose_cli.losses import LossTerms
-from taxpose_cli.model.goal_flow import GoalFlowConfig, SetAbstraction
+from taxpose_cli.model.goal_flow import GoalFlowConfig, point_features, set_abstractions
 from taxpose_cli.model.taxpose import Prediction
 from taxpose_cli.se3 import invert, transform_points
 
@@ -80,28 +80,20 @@ class StepPose(nn.Module):
     def __init__(self, cfg: GoalFlowConfig | None = None):
         super().__init__()
         self.cfg = c = cfg or GoalFlowConfig()
-        f_in = 1 + c.num_goals
-        w1, w2, wg = c.sa1_width, c.sa2_width, c.global_width
-        self.sa1 = SetAbstraction(c.sa1_npoint, c.sa1_radius, c.sa1_nsample, f_in, [w1 // 2, w1 // 2, w1])
-        self.sa2 = SetAbstraction(c.sa2_npoint, c.sa2_radius, c.sa2_nsample, w1, [w2 // 2, w2 // 2, w2])
-        self.sa3 = SetAbstraction(None, 0.0, 0, w2, [wg // 4, wg // 2, wg])
+        wg = c.global_width
+        self.sa1, self.sa2, self.sa3 = set_abstractions(c)  # Goal Flow's encoder, up to its global feature
         h = c.head_width
         self.head = nn.Sequential(nn.Linear(wg, 2 * h), nn.GroupNorm(math.gcd(8, 2 * h), 2 * h), nn.ReLU(inplace=True),
                                   nn.Linear(2 * h, h), nn.ReLU(inplace=True), nn.Linear(h, 7))
         nn.init.zeros_(self.head[-1].weight)  # starts at the identity step
         nn.init.zeros_(self.head[-1].bias)
 
-    def _features(self, P_a, P_b, goal):
-        from taxpose_cli.model.goal_flow import GoalFlow
-
-        return GoalFlow._features(self, P_a, P_b, goal)
-
     def forward(self, P_a: torch.Tensor, P_b: torch.Tensor, goal=None) -> Prediction:
         B, N, _ = P_a.shape
         M = P_b.shape[1]
         c = P_a.mean(dim=1)  # (B, 3)
         xyz = torch.cat([P_a, P_b], dim=1) - c.unsqueeze(1)
-        feat = self._features(P_a, P_b, goal)
+        feat = point_features(self.cfg.num_goals, P_a, P_b, goal)
         xyz1, f1 = self.sa1(xyz, feat)
         xyz2, f2 = self.sa2(xyz1, f1)
         _, f3 = self.sa3(xyz2, f2)  # (B, 1, wg)
