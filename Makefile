@@ -200,6 +200,11 @@ PN_MAX_STEPS ?= 3000
 PN_MAX_MINUTES ?=
 PN_STOP = --patience $(PN_PATIENCE) --set train.steps=$(PN_MAX_STEPS) \
 	$(if $(PN_MAX_MINUTES),--max-minutes $(PN_MAX_MINUTES),)
+# a training of TRAIN VAL RUN [ARGS] stopped on validation; with PN_MAX_MINUTES, a run that the budget ended
+# is made final from its best validation (--resume --finish)
+pn_train = taxpose train $(1) --val $(2) -o $(3) $(PN_SET) $(4) $(PN_STOP) $(call resume,$(3)) \
+	$(if $(PN_MAX_MINUTES),&& (test -f $(3)/model.pt || taxpose train $(1) --val $(2) -o $(3) $(PN_SET) $(4) \
+	$(PN_STOP) --resume --finish),)
 PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
@@ -215,14 +220,11 @@ data/partnet/goal_%_val.h5:
 data/partnet/goal_%.h5:
 	taxpose data generate partnet --goal $* -n 250 --seed 0 --workers 2 -o $@
 runs/partnet_gc/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
-	taxpose train $< --val data/partnet/all_val.h5 -o runs/partnet_gc $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_gc)
+	$(call pn_train,$<,data/partnet/all_val.h5,runs/partnet_gc)
 runs/partnet_%/model.pt: data/partnet/goal_%.h5 data/partnet/goal_%_val.h5
-	taxpose train $< --val data/partnet/goal_$*_val.h5 -o runs/partnet_$* $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_$*)
+	$(call pn_train,$<,data/partnet/goal_$*_val.h5,runs/partnet_$*)
 runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
-	taxpose train $< --val data/partnet/all_val.h5 -o runs/partnet_goal_flow $(PN_SET) --method goal-flow \
-	$(PN_STOP) $(call resume,runs/partnet_goal_flow)
+	$(call pn_train,$<,data/partnet/all_val.h5,runs/partnet_goal_flow,--method goal-flow)
 # The end-to-end baselines (App. G.2.4) on the expert's step demos of the same pairs (`taxpose data
 # trajectories`: OMPL paths cut into steps of <= 5 cm and 10 deg): E2E BC trained on them; E2E DAgger and
 # Trajectory Flow one DAgger round further (the first policy rolled out from PN_DAGGER_DEMOS of the training
@@ -230,24 +232,19 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # aggregated with the steps: the expert's plans are the round's cost), each stopped as above.
 data/partnet/%_steps.h5: data/partnet/%.h5
 	taxpose data trajectories $< -o $@
-PN_STEP_VAL = --val data/partnet/all_val_steps.h5
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_e2e_bc --method e2e-bc $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_e2e_bc)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc)
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_traj_flow0 --method traj-flow $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_traj_flow0)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow)
 PN_DAGGER_DEMOS ?= 250
 PN_DAGGER_STATES ?= 4
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@ \
 	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES)
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
-	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_e2e_dagger --method e2e-dagger $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_e2e_dagger)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger)
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
-	taxpose train $< $(PN_STEP_VAL) -o runs/partnet_traj_flow --method traj-flow $(PN_SET) $(PN_STOP) \
-	$(call resume,runs/partnet_traj_flow)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow)
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 data/models/partnet_gc.pt: runs/partnet_gc/model.pt

@@ -131,6 +131,7 @@ def train(
     patience: int = 0,
     select: str | None = None,
     max_minutes: float = 0.0,
+    finish: bool = False,
     started: float | None = None,
     report: dict | None = None,
 ) -> dict:
@@ -144,15 +145,19 @@ def train(
     ``patience`` (validations without improvement of ``select``, 0 = off) end the run early; with either,
     ``model.pt`` is the best validation's weights (``best.json`` names its step). ``max_minutes`` (0 = off)
     ends this invocation at a wall-clock budget with a checkpoint and no ``model.pt``: ``resume`` continues.
+    ``finish`` (with ``resume``) trains no further: it writes ``model.pt`` from the run as it stands (the best
+    validation's when stopping on validation), e.g. to make a budget-stopped or killed run final.
     ``started``: the ``time.perf_counter()`` the run's clock starts from (default: now); every metrics line
     gets ``elapsed_s``, accumulated over resumes. ``report``, if given, is filled with {"stopped": "steps" |
-    "until" | "patience" | "max_minutes", "step", "best_step", "elapsed_s"}.
+    "until" | "patience" | "max_minutes" | "finished", "step", "best_step", "elapsed_s"}.
     """
     t_start = time.perf_counter() if started is None else started
     if patience < 0:
         raise TaxposeError("--patience", f"{patience}; expected ≥ 0 (0 = off)")
     if not (max_minutes >= 0 and math.isfinite(max_minutes)):
         raise TaxposeError("--max-minutes", f"{max_minutes}; expected > 0")
+    if finish and not resume:
+        raise TaxposeError("--finish", "finishes a run in --out: pass --resume too")
     val_name = "val" if val_demos else "fit"  # "fit": fixed fresh transforms of the training demos
     known = metric_names(val_name)
     condition = parse_until(until, known) if until else None
@@ -273,8 +278,9 @@ def train(
     reason, step = None, start_step
     t_last, steps_since = time.perf_counter(), 0
     # the batches in a background thread (train.prefetch); if the loop raises, the idle thread ends with `feed`
-    feed = Prefetcher(sampler, cfg.train.batch_size, cfg.train.prefetch and start_step < cfg.train.steps)
-    for step in range(start_step + 1, cfg.train.steps + 1):
+    end_step = start_step if finish else cfg.train.steps
+    feed = Prefetcher(sampler, cfg.train.batch_size, cfg.train.prefetch and start_step < end_step)
+    for step in range(start_step + 1, end_step + 1):
         if scheduled:
             for group in optim.param_groups:
                 group["lr"] = lr_at(step, cfg.train)
@@ -327,10 +333,10 @@ def train(
         if reason is not None:
             break
     feed.close()
-    reason = reason or "steps"
+    reason = reason or ("finished" if finish else "steps")
     if dist.main:
         if reason != "max_minutes":
-            final = model_payload(cfg.train.steps if not stopping else step, metrics)
+            final = model_payload(step if stopping or finish else cfg.train.steps, metrics)
             if stopping and stop.best_step is not None:
                 final = load_checkpoint(ckpt_dir / _best_name(stop.best_step), task or None)
                 final = {k: v for k, v in final.items() if k not in ("format", "taxpose_version", "kind")}

@@ -253,6 +253,42 @@ def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_da
     assert min(after) >= stopped["elapsed_s"]  # the clock carries on from the budget stop
 
 
+def test_finish_makes_a_budget_stopped_run_final_from_its_best_validation(tmp_path, tiny_dataset):
+    """--resume --finish after a --max-minutes stop trains no step more and writes model.pt = the best
+    validation so far, best.json saying it was finished; --finish alone is refused."""
+    from taxpose_cli import training
+
+    common = sets(*TINY, "train.val_every=1", "train.checkpoint_every=100", "train.steps=12")
+    clock = {"t": 0.0}
+
+    def tick():
+        clock["t"] += 10.0
+        return clock["t"]
+
+    run = tmp_path / "f"
+    with pytest.MonkeyPatch.context() as clock_patch:
+        clock_patch.setattr(training.time, "perf_counter", tick)
+        result = invoke("train", tiny_dataset, "-o", run, *common, "--patience", "50", "--max-minutes", "3")
+    assert result.exit_code == 0, result.output
+    assert not (run / "model.pt").exists()
+    stopped = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert 2 <= stopped["step"] < 12
+    before = records(run)
+    result = invoke("train", tiny_dataset, "-o", run, *common, "--patience", "50", "--resume", "--finish")
+    assert result.exit_code == 0, result.output
+    assert records(run) == before  # not one step more
+    rot = [r["fit_rot_err_deg"] for r in vals(run)]
+    best = min(range(len(rot)), key=lambda i: (rot[i], i)) + 1
+    info = json.loads((run / "best.json").read_text())
+    assert info["stopped"] == "finished" and info["step"] == best and info["last_step"] == stopped["step"]
+    model = torch.load(run / "model.pt", weights_only=True)
+    kept = torch.load(run / "checkpoints" / f"best_{best:06d}.pt", weights_only=True)
+    assert model["step"] == best and all(torch.equal(model["model"][k], kept["model"][k]) for k in kept["model"])
+    assert "finished by --finish" in " ".join(result.output.split())
+    result = invoke("train", tiny_dataset, "-o", tmp_path / "g", *common, "--finish")
+    assert result.exit_code != 0 and "--finish" in result.output and "--resume" in result.output
+
+
 def test_bad_max_minutes():
     result = invoke("train", "nothing.h5", "-o", "x", "--max-minutes", "-1")
     assert result.exit_code == 2 and "--max-minutes" in result.output

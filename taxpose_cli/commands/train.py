@@ -59,6 +59,10 @@ def train(
     max_minutes: float = typer.Option(0.0, "--max-minutes",
                                       help="End this invocation after M wall-clock minutes with a checkpoint "
                                            "(--resume continues; 0 = no budget)."),
+    finish: bool = typer.Option(False, "--finish",
+                                help="With --resume: train no further and write model.pt from the run as it "
+                                     "stands (the best validation's with --until/--patience), e.g. after a "
+                                     "--max-minutes stop."),
 ):
     """Train a TAX-Pose model (App. E) on demos stored in HDF5.
 
@@ -135,7 +139,7 @@ def train(
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
                                resume=resume, device=device, precision=precision, progress=progress,
                                pretrained=pretrained, until=until, patience=patience, select=select,
-                               max_minutes=max_minutes, started=started, report=report)
+                               max_minutes=max_minutes, finish=finish, started=started, report=report)
     if not main_process:
         return
     minutes = report["elapsed_s"] / 60
@@ -146,7 +150,7 @@ def train(
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if not k.endswith("median"))
     if report["best_step"] is not None:
         why = {"until": "--until met", "patience": f"no better {select or known[0]} in {patience} validations",
-               "steps": "all steps done"}[report["stopped"]]
+               "steps": "all steps done", "finished": "finished by --finish"}[report["stopped"]]
         console.print(f"[green]done[/green] ({why} at step {report['step']}, {minutes:.1f} min): {out / 'model.pt'} "
                       f"= best step {report['best_step']}  ({shown})")
         return
