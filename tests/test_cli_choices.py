@@ -42,6 +42,7 @@ CASES = [
     (("data", "objects", "ndf"), "--object", ("mug", "bowl", "bottle")),
     (GEN_PN, "--goal", ("in", "on", "left", "right", "all")), (GEN_PN, "--split", ("train", "test")),
     (GEN_PN, "--action-cloud", ("full", "rendered")),
+    (GEN_PN, "--site", ("labelled", "random", "nominal")), (GEN_PN, "--camera", ("random", "fixed", "arc")),
     (EVAL_PN, "--method", ("auto", "taxpose", "goal-flow", "e2e-bc", "e2e-dagger", "traj-flow")), (EVAL_PN, "--goal", ("in", "on", "left", "right", "all")),
     (EVAL_PN, "--device", DEVICE), (EVAL_PN, "--precision", PRECISION),
 ]
