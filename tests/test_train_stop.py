@@ -218,6 +218,18 @@ def test_resume_with_other_stopping_criteria_is_refused(tmp_path, tiny_dataset):
     assert result.exit_code == 2 and "cannot resume with other --select/--until" in result.output
 
 
+def ticking_clock(seconds: float = 10.0):
+    """A fake clock for the training loop only: each reading is ``seconds`` later, so a budget ends the run
+    after a known number of readings, whatever this machine's speed."""
+    clock = {"t": 0.0}
+
+    def tick():
+        clock["t"] += seconds
+        return clock["t"]
+
+    return tick
+
+
 def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_dataset):
     """A budget stop writes a checkpoint and no model.pt; --resume finishes the run with the weights, metrics
     and elapsed clock of an uninterrupted one."""
@@ -226,13 +238,7 @@ def test_max_minutes_ends_cleanly_and_resume_continues_exactly(tmp_path, tiny_da
     common = sets(*TINY, "train.val_every=2", "train.checkpoint_every=100", "train.steps=6")
     whole = tmp_path / "whole"
     assert invoke("train", tiny_dataset, "-o", whole, *common).exit_code == 0
-    # a fake clock for the training loop only: each reading is 10 s later, so a 1-minute budget ends the
-    # run after a known number of readings, whatever this machine's speed
-    clock = {"t": 0.0}
-
-    def tick():
-        clock["t"] += 10.0
-        return clock["t"]
+    tick = ticking_clock()
 
     run = tmp_path / "b"
     with pytest.MonkeyPatch.context() as clock_patch:  # its own patch: undoing it leaves conftest's patches alone
@@ -259,11 +265,7 @@ def test_finish_makes_a_budget_stopped_run_final_from_its_best_validation(tmp_pa
     from taxpose_cli import training
 
     common = sets(*TINY, "train.val_every=1", "train.checkpoint_every=100", "train.steps=12")
-    clock = {"t": 0.0}
-
-    def tick():
-        clock["t"] += 10.0
-        return clock["t"]
+    tick = ticking_clock()
 
     run = tmp_path / "f"
     with pytest.MonkeyPatch.context() as clock_patch:
