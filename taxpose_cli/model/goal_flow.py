@@ -142,8 +142,10 @@ class SetAbstraction(nn.Module):
             centres = gather(xyz, farthest_points(xyz.detach(), self.npoint))  # (B, S, 3)
             idx = ball_query(xyz.detach(), centres.detach(), self.radius, self.nsample)  # (B, S, ns)
             grouped = torch.cat([gather(xyz, idx) - centres.unsqueeze(2), gather(feat, idx)], dim=-1)
-        h = self.mlp(grouped.permute(0, 3, 1, 2))  # (B, C', S, ns)
-        return centres, h.max(dim=-1).values.transpose(1, 2)  # (B, S, C')
+        h = self.mlp(grouped.permute(0, 3, 1, 2))  # (B, C', S, ns), laid out channels-last: (B, S, ns, C')
+        # pooled over ns in that layout, C' contiguous: h.max(dim=-1) strides by C' and is 3-4x slower on a
+        # CPU; amax, not max: no indices to compute (the same values)
+        return centres, h.permute(0, 2, 3, 1).amax(dim=2)  # (B, S, C')
 
 
 class FeaturePropagation(nn.Module):
