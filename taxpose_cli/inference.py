@@ -192,8 +192,9 @@ class Predictor:
 
         pol = self.cfg.policy
         T, X = np.eye(4), P_a
+        anchor = self._anchor_subsets(P_b)  # the anchor does not move: its subsets are drawn once
         for _ in range(pol.max_steps):
-            D = self._one_shot(X, P_b, goal, None)
+            D = self._one_shot(X, P_b, goal, None, anchor)
             c_before = X.mean(axis=0)
             X = X @ D[:3, :3].T + D[:3, 3]
             T = D @ T
@@ -205,14 +206,26 @@ class Predictor:
                 break
         return T
 
-    def _one_shot(self, P_a, P_b, goal: int | None, spread):
-        """The network's one pose (4, 4) of checked clouds, centred for exact equivariance (class doc)."""
+    def _anchor_subsets(self, P_b):
+        """(centre, subsets) of the anchor about its own centroid for :meth:`_one_shot` (farthest-point
+        sampling commutes with translation, so a rollout draws them once and moves them)."""
+        c_b = P_b.mean(axis=0)
+        return c_b, self.subsets(P_b - c_b, "anchor")
+
+    def _one_shot(self, P_a, P_b, goal: int | None, spread, anchor=None):
+        """The network's one pose (4, 4) of checked clouds, centred for exact equivariance (class doc): TAX-Pose
+        centres each cloud on itself, Goal Flow and the step policies the scene on the action cloud.
+        ``anchor``: :meth:`_anchor_subsets` of P_b, drawn already."""
         import numpy as np
+        import torch
 
         c_a = P_a.mean(axis=0)
-        c_b = P_b.mean(axis=0) if self.cfg.model.method == "taxpose" else c_a
-        A, B = P_a - c_a, P_b - c_b
-        T_c = self.run(self.subsets(A, "action"), self.subsets(B, "anchor"), goal, batch=True)  # (K, 4, 4)
+        c_own, B_sub = anchor if anchor is not None else self._anchor_subsets(P_b)
+        c_b = c_own if self.cfg.model.method == "taxpose" else c_a
+        if c_b is not c_own:
+            B_sub = B_sub + torch.as_tensor(c_own - c_b, dtype=torch.float32)
+        A = P_a - c_a
+        T_c = self.run(self.subsets(A, "action"), B_sub, goal, batch=True)  # (K, 4, 4)
         if len(T_c) > 1:
             T_c, rms = combine_poses(T_c, A, self.combine)
         else:
