@@ -238,7 +238,7 @@ runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_ste
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc)
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow)
-PN_DAGGER_DEMOS ?= 250
+PN_DAGGER_DEMOS ?= 150
 PN_DAGGER_STATES ?= 4
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@ \
