@@ -227,3 +227,38 @@ def test_a_killed_trajectories_run_resumes_to_the_same_file(tmp_path, monkeypatc
     assert len(again) == len(full)
     for a, b in zip(again, full):
         assert np.array_equal(a.action_points, b.action_points) and np.array_equal(a.transform, b.transform)
+
+
+def test_a_rollout_step_is_the_policy_on_the_moved_scene_subsampled_afresh(tmp_path):
+    """A rollout draws the anchor's farthest-point subsets once and moves them with the scene's centre: each of
+    its steps equals the network's step on that state's scene centred and subsampled from scratch."""
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.inference import Predictor
+    from taxpose_cli.model import build_network
+
+    overrides = {"model.method": "e2e", "policy.max_steps": 4, "policy.label": "e2e-bc", "sample.num_points": 64,
+                 "sample.action_points": 64, "sample.anchor_points": 128, **dict(kv.split("=") for kv in TINY_PN)}
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(0)
+    net = build_network(cfg)
+    with torch.no_grad():  # a policy that moves (a fresh head's last layer is zero: the identity step)
+        net.head[-1].weight.normal_(0.0, 0.5)
+        net.head[-1].bias.copy_(torch.tensor([0.05, -0.03, 0.02, 0.1, -0.05, 0.08, 0.0]))
+    save_checkpoint(tmp_path / "policy.pt", {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
+                                             "model": net.state_dict(), "step": 0})
+    rng = np.random.default_rng(5)
+    P_a = _box_cloud([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05], 100, rng) + [0.0, 0.0, 0.3]  # FPS to 64
+    P_b = _box_cloud([0.4, -0.2, 0.0], [0.6, 0.2, 0.2], 400, rng)  # FPS to 128
+    pr = Predictor(tmp_path / "policy.pt", "cpu", "fp32", 0)
+    visited = [np.eye(4)]
+    pr.rollout(P_a, P_b, None, visited)
+    assert len(visited) == 5  # four steps, none small enough to stop on
+    for before, after in zip(visited[:-1], visited[1:]):
+        X = P_a @ before[:3, :3].T + before[:3, 3]
+        c = X.mean(axis=0)
+        T = pr.run(pr.subsets(X - c, "action"), pr.subsets(P_b - c, "anchor"), None)  # about the scene's centre
+        T[:3, 3] += c - T[:3, :3] @ c
+        step = after @ np.linalg.inv(before)
+        assert np.linalg.norm(step[:3, 3]) > 0.01  # it moves
+        assert np.allclose(step, T, atol=1e-4)
