@@ -220,10 +220,10 @@ class Predictor:
         import torch
 
         c_a = P_a.mean(axis=0)
-        c_own, B_sub = anchor if anchor is not None else self._anchor_subsets(P_b)
-        c_b = c_own if self.cfg.model.method == "taxpose" else c_a
-        if c_b is not c_own:
-            B_sub = B_sub + torch.as_tensor(c_own - c_b, dtype=torch.float32)
+        c_b, B_sub = anchor if anchor is not None else self._anchor_subsets(P_b)
+        if self.cfg.model.method != "taxpose":  # the anchor about the action's centre
+            B_sub = B_sub + torch.as_tensor(c_b - c_a, dtype=torch.float32)
+            c_b = c_a
         A = P_a - c_a
         T_c = self.run(self.subsets(A, "action"), B_sub, goal, batch=True)  # (K, 4, 4)
         if len(T_c) > 1:
