@@ -235,18 +235,21 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 data/partnet/%_steps.h5: data/partnet/%.h5
 	taxpose data trajectories $< -o $@
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc $(PN_STEP_SELECT))
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow)
-PN_DAGGER_DEMOS ?= 150
-PN_DAGGER_STATES ?= 4
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow $(PN_STEP_SELECT))
+# a step policy's validations are ranked by its steps' translation error: a step turns at most 10 deg, and a
+# degree of error about the centroid moves the points millimetres where the translation's error is centimetres
+PN_STEP_SELECT = --select val_trans_err_m
+PN_DAGGER_DEMOS ?= 100
+PN_DAGGER_STATES ?= 8
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@ \
 	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES)
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow)
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow $(PN_STEP_SELECT))
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 data/models/partnet_gc.pt: runs/partnet_gc/model.pt
