@@ -210,7 +210,7 @@ pn_train = taxpose train $(1) --val $(2) -o $(3) $(PN_SET) $(4) $(PN_STOP) $(cal
 PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
-	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json)
+	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_reference.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 --workers 2 -o $@
 data/partnet/all_val.h5:
@@ -250,6 +250,9 @@ runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow $(PN_STEP_SELECT))
+# beside Table 9: the not-moving errors and the step policies' rollout lengths on every 28th test pair
+results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt) data/partnet/all_test.h5
+	$(PYTHON) -m taxpose_partnet.reference $@ data/partnet/all_test.h5 $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt)
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 data/models/partnet_gc.pt: runs/partnet_gc/model.pt

@@ -183,3 +183,21 @@ def _unseen():
     from taxpose_partnet.furniture import CATEGORIES, instance_ids
 
     return {i for c in CATEGORIES for i in instance_ids(c, "test")}
+
+
+def test_not_moving_scores_each_start_by_its_distance_from_the_goal_in_table_9s_averaging(tmp_path):
+    """The reference beside Table 9: T = I's errors are the goal transforms' own angle and length, averaged per
+    (goal, category) cell, then per goal, then over goals."""
+    from taxpose_partnet.reference import not_moving
+
+    rng = np.random.default_rng(4)
+    data = _pairs(tmp_path / "test.h5", rng)
+    from taxpose_cli.dataset import Dataset
+
+    lengths = [float(np.linalg.norm(d.transform[:3, 3])) for d in Dataset(data)]
+    r = not_moving(data)
+    # goals: 0 (microwave, oven: one cell each), 1 (microwave), 3 (drawer); pure translations: no rotation
+    in_goal = (lengths[0] + lengths[2]) / 2
+    assert r["per_goal"][GOALS[0]]["trans_err_m"] == pytest.approx(in_goal)
+    assert r["average"]["trans_err_m"] == pytest.approx((in_goal + lengths[1] + lengths[3]) / 3)
+    assert r["average"]["rot_err_deg"] == pytest.approx(0.0, abs=1e-6)
