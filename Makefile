@@ -22,7 +22,7 @@ help:
 	@echo "                                     (~25 min each alone, ~40-60 two at once), int8 exports, 100-trial"
 	@echo "                                     evals, Table 7's curves (~4 h on 2 cores)"
 	@echo "make reproduce-ablations             Tables 5-7 on mug place: a run per ablated setting (the shipped recipe,"
-	@echo "                                     ~40 min each two at once), 100 upright trials each, curves (~5 h)"
+	@echo "                                     ~40 min each two at once with AMX bf16), 100 upright trials each, curves (~8 h)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
 	@echo "                                     errors (~2 h on 2 cores)"
 	@echo "make bench                           time planning, a training step and a prediction (fp32, bf16), their kernel floor"
@@ -147,17 +147,24 @@ results/pretrain_curves_%.png: runs/mug_%_pretrained/model.pt runs/mug_%_scratch
 # each is evaluated on 100 upright test trials, seed 0, teleported, with the shipped grasp model. `scratch` is
 # also Table 7's from-scratch run (python -m taxpose_cli.time_to_bar on it and on runs/mug_place).
 # The 16-dim row pretrains 16-dim embeddings (data/emb/<category>_16.pt).
-ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16 full_s1 noresid_s1 mlp_s1
+ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16 nodisp nocorr nocons scaled \
+	full_s1 noresid_s1 mlp_s1 frozen_s1
 ABL_SET_dot = --set model.correspondence=dot
 ABL_SET_noresid = --set model.residuals=false
 ABL_SET_uniform = --set model.weights=uniform
 ABL_SET_frozen = --freeze-embedding
 ABL_SET_mlp = --set model.cross=mlp
 ABL_SET_emb16 = --set model.emb_dims=16
+# the loss rows of Table 6 (Eq. 22's weights: loss.disp, loss.cons = lambda1, loss.corr = lambda2)
+ABL_SET_nodisp = --set loss.disp=0
+ABL_SET_nocorr = --set loss.corr=0
+ABL_SET_nocons = --set loss.cons=0
+ABL_SET_scaled = --set loss.disp=0 --set loss.cons=1.1
 # second seeds (issue 17: a surprising row gets one, and so does the full model it is compared with)
 ABL_SET_full_s1 = --set train.seed=1
 ABL_SET_noresid_s1 = $(ABL_SET_noresid) --set train.seed=1
 ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
+ABL_SET_frozen_s1 = $(ABL_SET_frozen) --set train.seed=1
 ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
 ABL_PRE_dot = $(call ABL_PRE,)
 ABL_PRE_noresid = $(call ABL_PRE,)
@@ -169,6 +176,11 @@ ABL_PRE_emb16 = $(call ABL_PRE,_16)
 ABL_PRE_full_s1 = $(call ABL_PRE,)
 ABL_PRE_noresid_s1 = $(call ABL_PRE,)
 ABL_PRE_mlp_s1 = $(call ABL_PRE,)
+ABL_PRE_frozen_s1 = $(call ABL_PRE,)
+ABL_PRE_nodisp = $(call ABL_PRE,)
+ABL_PRE_nocorr = $(call ABL_PRE,)
+ABL_PRE_nocons = $(call ABL_PRE,)
+ABL_PRE_scaled = $(call ABL_PRE,)
 ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
 reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) results/ablations/curves.png
 data/emb/%_16.pt:

@@ -1,6 +1,7 @@
 """Joint-space planning for the Panda (taxpose_cli.planning.joint_planner, `taxpose plan --robot panda`): every
-link is checked against the anchor, the table and the other links, a path around a wall keeps every link off
-it (checked independently by PyBullet's own collision queries), and a seed gives the same path in any process."""
+link is checked against the anchor, the table and the other links, a carried object against the arm's own
+links and base, a path around a wall keeps every link off it (checked independently by PyBullet's own collision
+queries), a start a hair past a joint limit still plans, and a seed gives the same path in any process."""
 
 from __future__ import annotations
 
@@ -82,6 +83,82 @@ def test_links_below_the_table_and_folded_onto_each_other_are_collisions(arm):
             if p.getClosestPoints(arm.kin.body, arm.kin.body, 0.0, linkIndexA=a, linkIndexB=b, physicsClientId=arm.kin.cid)]
     assert (0, 8) in real, "PyBullet agrees: the hand (8) touches link 1 (0)"
     assert "links 0-8" in low.collisions(folded)
+
+
+@pytest.fixture(scope="module")
+def held_cube(arm):
+    """A 4 cm cube carried with the hand at the left configuration, 0.3 m behind and 0.15 m above the hand's
+    end (a long object's far end), its reconstruction, and PyBullet's box of it in the arm's client."""
+    from taxpose_cli.planning.collision import CollisionChecker
+    from taxpose_cli.planning.meshing import reconstruct
+
+    g = np.linspace(-0.02, 0.02, 9)
+    cube = np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3)
+    cube = cube[np.abs(cube).max(axis=1) > 0.019]
+    far = reconstruct(cube + [2.0, 2.0, 2.0], 0.005)  # an anchor nowhere near
+    offset = np.array([-0.3, 0.0, 0.15, 1.0])  # in the hand's frame
+    arm.kin.set_joints(arm.left, fingers=None)
+    H_held = arm.kin.hand_pose()
+    centre = (H_held @ offset)[:3]
+    checker = ArmChecker(arm.geo, None, None, CollisionChecker(far, reconstruct(cube + centre, 0.005), None), H_held)
+    p = arm.kin.p
+    box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02] * 3, physicsClientId=arm.kin.cid)
+    body = p.createMultiBody(0, box, basePosition=[2.0, 2.0, 2.0], physicsClientId=arm.kin.cid)
+    qs = {}
+    for name, xyz in (("base", (0.3, 0.0, 0.25)), ("shoulder", (0.35, 0.0, 0.3))):
+        arm.kin.set_joints(REST)
+        qs[name], err = arm.kin.ik(_down(*xyz))
+        assert err < 1e-3
+    return SimpleNamespace(checker=checker, offset=offset, body=body, **qs)
+
+
+def _bullet_object_touches(arm, cube, q) -> set[str]:
+    """PyBullet's answer: which of the Panda's links (at q) touch the cube carried with the hand."""
+    arm.kin.set_joints(q, fingers=None)
+    c = (arm.kin.hand_pose() @ cube.offset)[:3]
+    p = arm.kin.p
+    p.resetBasePositionAndOrientation(cube.body, c.tolist(), [0, 0, 0, 1], physicsClientId=arm.kin.cid)
+    p.performCollisionDetection(physicsClientId=arm.kin.cid)
+    hits = {pt[3] for pt in p.getClosestPoints(arm.kin.body, cube.body, 0.0, physicsClientId=arm.kin.cid)}
+    p.resetBasePositionAndOrientation(cube.body, [2.0, 2.0, 2.0], [0, 0, 0, 1], physicsClientId=arm.kin.cid)
+    return {"base" if link == -1 else f"link {link}" for link in hits}
+
+
+def test_a_carried_object_swung_into_the_robots_base_or_shoulder_is_a_collision(arm, held_cube):
+    ch = held_cube.checker
+    assert not ch.collisions(arm.left) and not _bullet_object_touches(arm, held_cube, arm.left)
+    for name, expected in (("base", {"base"}), ("shoulder", {"base", "link 0"})):
+        q = getattr(held_cube, name)
+        assert _bullet_object_touches(arm, held_cube, q) == expected  # PyBullet agrees the scene is what we meant
+        found = {c.removeprefix("object: ") for c in ch.collisions(q) if c.startswith("object: ")}
+        assert expected <= found, (name, found)
+        assert ch.in_collision(q)
+        assert ch.without_object().in_collision(q)  # the approach's checker keeps the object off the arm too
+
+
+def test_links_the_object_touches_where_it_is_held_are_left_out_of_its_checks(arm, held_cube):
+    import copy
+
+    ch = copy.copy(held_cube.checker)  # hold_at changes what it checks
+    touching = ch.hold_at(held_cube.shoulder)
+    assert {"base", "link 0"} <= set(touching)
+    assert not [c for c in ch.collisions(held_cube.shoulder) if c.startswith("object: ")]
+    assert ch.hold_at(arm.left) == []  # nothing touches at the left configuration
+
+
+def test_a_start_a_hair_past_a_joint_limit_still_plans_around_the_wall(arm):
+    """The simulation's joints can rest just past a URDF limit; OMPL refuses such a start, so the search
+    starts on the limit and the path begins where the arm is."""
+    from taxpose_cli.planning.panda import UPPER
+
+    start = np.array(arm.left, dtype=np.float64)
+    start[6] = UPPER[6] + 0.003
+    assert not arm.checker.in_collision(start)
+    path = plan_joints(arm.checker, start, [arm.right], JointPlanSettings(seed=0, max_checks=20_000))
+    assert path.status == "success" and len(path.qs) >= 3, path.message
+    np.testing.assert_array_equal(path.qs[0], start)
+    np.testing.assert_allclose(path.qs[-1], arm.right)
+    assert not any(_bullet_touches(arm, q) for q in densify(path.qs, 0.02))
 
 
 def test_no_ik_solution_is_unreachable(arm):

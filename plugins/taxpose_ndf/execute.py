@@ -26,7 +26,8 @@ Arm (:func:`plan_arm`, ``arm="planned"``, the default): the arm's motion is plan
 (``taxpose_cli.planning.joint_planner``): the goal's IK configurations are followed back along the final
 approach to the pre-place pose, and one whose approach keeps every link off the reconstructed anchor, the
 table and the arm's own shoulder is the carry's goal; OMPL plans the carry from the configuration after
-the lift to it, every link and the object (moved with the hand) checked every 0.02 rad. Outcome kinds:
+the lift to it, every link and the object (moved with the hand: against the anchor, the table and the
+arm's own links and base) checked every 0.02 rad. Outcome kinds:
 unreachable (no IK at the goal or along the approach), arm_collision (every approach touches with a
 link), arm_no_path (no carry within the check budget, or the arm starts in collision). With
 ``arm="follow"`` (the earlier pipeline, :func:`arm_motion`) the hand follows the object's SE(3) path by IK,
@@ -349,8 +350,9 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
 
     The goal's configurations (``Robot.configurations``) are each followed back along the final approach to
     the pre-place pose (``Robot.follow``); one whose approach keeps every link off the anchor, the table
-    and the arm's shoulder (:class:`taxpose_cli.planning.joint_planner.ArmChecker` without the object, which
-    the approach brings into contact) gives a pre-place configuration. The carry from the configuration
+    and the arm's shoulder, and the object off the arm's links and base
+    (:class:`taxpose_cli.planning.joint_planner.ArmChecker` without the object's checks against the anchor,
+    which the approach brings it into contact with) gives a pre-place configuration. The carry from the configuration
     now to any of them is OMPL's (``plan_joints``), the object moved with the hand and checked as well.
     Statuses: ``mode`` planned; ``ok`` False with ``why`` unreachable (no IK at the goal or along the
     approach), arm_collision (every approach touches with a link) or arm_no_path (the joint planner
@@ -360,9 +362,10 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
     geo = arm_geometry()
     table_z = plan.checker.table_z
     carrying = ArmChecker(geo, plan.checker.anchor, table_z, plan.checker, H_held)
-    links_only = carrying.without_object()  # the approach brings the object into contact by design
     saved = robot.save_state()
     q_now = robot.joints()
+    grazed = carrying.hold_at(q_now)  # links the held object's reconstruction touches already: not checked
+    links_only = carrying.without_object()  # the approach brings the object onto the anchor by design
     hands = [T @ H_held for T in plan.poses[1:]]
     k = plan.approach_from  # hands[k - 1] is the pre-place pose, hands[k:] the approach to the goal
     ends, goal_error = robot.configurations(hands[-1], q_now, EXTRA_SEEDS)
@@ -386,6 +389,7 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
                                                                       s.simplify_checks, JOINT_STEP))
         motion.checks += path.checks
         motion.arm_plan = {"status": path.status, "message": path.message, "checks": path.checks,
+                           "object_unchecked_links": grazed,
                            "search_checks": path.search_checks, "waypoints": len(path.qs),
                            "joint_travel_rad": path.joint_travel}
         if path.status != "success":

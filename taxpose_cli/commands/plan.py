@@ -183,6 +183,7 @@ def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect"
         H_start = kin.hand_pose()
         held = CollisionChecker(rec_b, rec_a, table_z)
         checker = ArmChecker(geo, rec_b, table_z, held, H_start)
+        grazed = checker.hold_at(arm["start"])  # what the held action already touches is not checked
         settings = JointPlanSettings(planner, seed, max_checks, simplify_checks, arm["step"])
         H_goal = np.asarray(T_goal) @ H_start
         path, least = plan_carry(checker, arm["start"], H_goal, settings)
@@ -202,7 +203,8 @@ def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect"
         "robot": {"name": arm["name"], "urdf": "pybullet_data/franka_panda/panda.urdf",
                   "base": arm["base"].tolist(), "start_joints": arm["start"].tolist(),
                   "goal_hand_pose": H_goal.tolist(), "least_ik_error": least,
-                  "checked_links": list(geo.links), "self_collision_pairs": len(checker.self_pairs)},
+                  "checked_links": list(geo.links), "self_collision_pairs": len(checker.self_pairs),
+                  "action_unchecked_links": grazed},
         "joint_step_rad": arm["step"], "joint_travel_rad": path.joint_travel, "num_waypoints": len(path.qs),
         "joints": [np.asarray(q).tolist() for q in path.qs], "hand_poses": [H.tolist() for H in hands],
         "poses": [T.tolist() for T in poses], "goal_transform": np.asarray(T_goal).tolist(),

@@ -10,8 +10,10 @@ The state is the arm's 7 joint angles (radians) within the URDF's limits. A conf
   not checked: their convex hulls overlap where the meshes are apart (a folded elbow), and the
   simulation's Panda, loaded without self-collision, passes through them too;
 - the carried object, moved rigidly with the hand, is free of the anchor and the table (the SE(3)
-  planner's :class:`taxpose_cli.planning.collision.CollisionChecker`).
-The carried object is not checked against the arm's links: the fingers hold it.
+  planner's :class:`taxpose_cli.planning.collision.CollisionChecker`), and of the arm's own links and base:
+  every link but the hand and fingers that hold it, less those it already touches where it is held
+  (:meth:`ArmChecker.hold_at`). A carry that swings the object through the robot's base knocks it out of
+  a friction grip (seen in simulation: a held mug struck the base and link 0 with up to 66 N).
 
 Budgets are collision checks, never wall-clock time, as for the SE(3) planner: OMPL's generator is seeded,
 the search stops after ``max_checks`` validity checks or at the first exact solution, the path is then
@@ -27,7 +29,7 @@ from itertools import combinations
 
 import numpy as np
 
-from taxpose_cli.planning.panda import LOWER, REST, SEEDS, UPPER, PandaGeometry
+from taxpose_cli.planning.panda import HAND, LOWER, REST, SEEDS, UPPER, PandaGeometry, inside_hull
 from taxpose_cli.planning.planner import _middle_first, resolve_planner
 
 
@@ -76,7 +78,59 @@ class ArmChecker:
             geometry.place(np.array(q))
             touching_at_rest |= {(a, b) for a, b in self._pairs(links) if self._touch(a, b)}
         self.self_pairs = [(a, b) for a, b in self._pairs(links) if (a, b) not in touching_at_rest]
+        # the carried object against the links that do not hold it (indices into links) and the base
+        self.object_links = [i for i, link in enumerate(links) if link < HAND] if held is not None else []
+        self.object_base = held is not None and geometry.base_object is not None
+        self.object_scene = held is not None  # the carried object against the anchor and the table
+        # a few of its vertices: FCL's meshes touch only where surfaces cross, so an object wholly inside a
+        # link's hull is found by a vertex inside it
+        verts = held._action_verts if held is not None else np.zeros((0, 3))
+        self._object_probes = verts[:: max(1, len(verts) // 32)]
         self.checks = 0
+
+    def hold_at(self, q: np.ndarray) -> list[str]:
+        """Leave out of the carried object's checks the links (and base) it touches with the arm at ``q``,
+        where the hand holds it as ``held`` has it; returns them ('link L', 'base'). A reconstruction
+        from the cameras is a little larger than the object, and the fingers' neighbours may graze it."""
+        if self.held is None:
+            return []
+        touching = self._object_contacts(self.geo.place(np.asarray(q, dtype=np.float64)), first=False)
+        self.object_links = [i for i in self.object_links if f"link {self.geo.links[i]}" not in touching]
+        self.object_base = self.object_base and "base" not in touching
+        return touching
+
+    def _object_contacts(self, frames: list[np.ndarray], first: bool) -> list[str]:
+        """The arm's links (and base) that the carried object touches, the links at ``frames`` (the
+        geometry's :meth:`~PandaGeometry.place`)."""
+        import fcl
+
+        M = self.object_motion()
+        self.held._place(M)
+        obj = self.held._action_obj
+        c = M[:3, :3] @ self.held._action_centre + M[:3, 3]
+        r = self.held._action_radius
+        probes = None
+        found = []
+
+        def touches(link_obj, planes, T) -> bool:
+            nonlocal probes
+            if fcl.collide(link_obj, obj, self._request, fcl.CollisionResult()):
+                return True
+            if probes is None:
+                probes = self._object_probes @ M[:3, :3].T + M[:3, 3]
+            return inside_hull(planes, T, probes)
+
+        for i in self.object_links:
+            if float(np.linalg.norm(frames[i][:3, 3] - c)) > r + self.geo.radii[i]:
+                continue
+            if touches(self.geo.objects[i], self.geo.planes[i], frames[i]):
+                found.append(f"link {self.geo.links[i]}")
+                if first:
+                    return found
+        if (self.object_base and float(np.linalg.norm(self.geo.base_origin - c)) <= r + self.geo.base_radius
+                and touches(self.geo.base_object, self.geo.base_planes, self.geo.base_frame)):
+            found.append("base")
+        return found
 
     @staticmethod
     def _pairs(links):
@@ -94,8 +148,9 @@ class ArmChecker:
         return bool(fcl.collide(self.geo.objects[a], self.geo.objects[b], self._request, fcl.CollisionResult()))
 
     def collisions(self, q: np.ndarray, first: bool = False) -> list[str]:
-        """What the arm at ``q`` touches: 'link L: table', 'link L: anchor', 'links L-M', 'object' (PyBullet
-        link indices); with ``first``, only the first found."""
+        """What the arm at ``q`` touches: 'link L: table', 'link L: anchor', 'links L-M', 'object' (the carried
+        object on the anchor or table), 'object: link L' or 'object: base' (PyBullet link indices); with
+        ``first``, only the first found."""
         import fcl
 
         frames = self.geo.place(np.asarray(q, dtype=np.float64))
@@ -120,16 +175,22 @@ class ArmChecker:
                 found.append(f"links {self.geo.links[a]}-{self.geo.links[b]}")
                 if first:
                     return found
-        if self.held is not None and self.held.in_collision(self.object_motion()):
+        if self.held is not None and self.object_scene and self.held.in_collision(self.object_motion()):
             found.append("object")
+            if first:
+                return found
+        if self.held is not None:
+            found += [f"object: {what}" for what in self._object_contacts(frames, first)]
         return found
 
     def without_object(self) -> "ArmChecker":
-        """The same checks less the carried object's (sharing the meshes and link pairs; its own count)."""
+        """The same checks less the carried object's against the anchor and the table, which a final approach
+        brings into contact by design; its checks against the arm's own links and base stay (sharing the
+        meshes and link pairs; its own count)."""
         import copy
 
         other = copy.copy(self)
-        other.held, other.checks = None, 0
+        other.object_scene, other.checks = False, 0
         return other
 
     def object_motion(self) -> np.ndarray:
@@ -231,11 +292,13 @@ def plan_joints(checker: ArmChecker, q_start: np.ndarray, goals: list[np.ndarray
             st[j] = float(q[j])
         return st
 
+    # OMPL refuses a start or goal outside the bounds: the simulation's joints may rest a hair past a limit
+    lo, hi = np.asarray(LOWER), np.asarray(UPPER)
     ss.setStateValidityChecker(valid)
-    ss.setStartState(state(q_start))
+    ss.setStartState(state(np.clip(q_start, lo, hi)))
     goal_states = ob.GoalStates(ss.getSpaceInformation())
     for _, g in free_goals:
-        goal_states.addState(state(g))
+        goal_states.addState(state(np.clip(g, lo, hi)))
     ss.setGoal(goal_states)
     ss.setPlanner(resolve_planner(s.planner)[1](ss.getSpaceInformation()))
     ptc = ob.plannerOrTerminationCondition(budget, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
@@ -244,6 +307,9 @@ def plan_joints(checker: ArmChecker, q_start: np.ndarray, goals: list[np.ndarray
     path, note = None, f"no path within {s.max_checks} collision checks"
     if ss.haveExactSolutionPath():
         path = [as_array(st) for st in ss.getSolutionPath().getStates()]
+        path[0] = q_start  # the clipped ends back where they are (within a check step: densely re-checked)
+        path[-1] = free_goals[int(np.argmin([float(np.abs(path[-1] - np.clip(g, lo, hi)).max())
+                                             for _, g in free_goals]))][1]
     del ss, space, bounds, ptc, budget, valid, goal_states
     if path is None:
         return JointPath("no_path", checks=checker.checks - first, search_checks=searched, message=note)

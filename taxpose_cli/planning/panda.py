@@ -73,8 +73,10 @@ class PandaKinematics:
         """The URDF frames (4, 4) of ``links`` (PyBullet link indices, -1 = base) at the current joints."""
         out = []
         for link in links:
-            if link == -1:
+            if link == -1:  # PyBullet gives the base's inertial frame: back to its URDF frame
                 pos, quat = self.p.getBasePositionAndOrientation(self.body, physicsClientId=self.cid)
+                local = self.p.getDynamicsInfo(self.body, -1, physicsClientId=self.cid)[3:5]
+                pos, quat = self.p.multiplyTransforms(pos, quat, *self.p.invertTransform(*local))
             else:
                 s = self.p.getLinkState(self.body, link, computeForwardKinematics=True, physicsClientId=self.cid)
                 pos, quat = s[4], s[5]
@@ -182,8 +184,25 @@ def panda_client(base: np.ndarray | None = None) -> PandaKinematics:
     return kin
 
 
+def _planes(hull) -> tuple[np.ndarray, np.ndarray]:
+    """The face planes of a convex hull in its frame: outward normals (F, 3) and offsets (F,); a point x
+    is inside when every ``normals @ x - offsets`` is <= 0."""
+    normals = np.asarray(hull.face_normals, dtype=np.float64)
+    offsets = np.einsum("ij,ij->i", normals, np.asarray(hull.vertices, dtype=np.float64)[hull.faces[:, 0]])
+    return normals, offsets
+
+
+def inside_hull(planes: tuple[np.ndarray, np.ndarray], T: np.ndarray, points: np.ndarray) -> bool:
+    """Whether any of ``points`` (K, 3, world) lies inside the convex hull whose face planes (its frame) are
+    ``planes`` and whose frame is at ``T`` (4, 4)."""
+    normals, offsets = planes
+    local = (points - T[:3, 3]) @ T[:3, :3]  # (K, 3) in the hull's frame
+    return bool(((local @ normals.T - offsets) <= 0.0).all(axis=1).any())
+
+
 class PandaGeometry:
-    """The collision hull of every checked link (all but the base's), as an FCL object to be posed.
+    """The collision hull of every checked link (all but the base's), as an FCL object to be posed, and
+    the base's (``base_object``, fixed where the robot stands).
 
     ``links``: PyBullet link indices with a collision mesh; ``objects[i]`` the FCL CollisionObject of
     ``links[i]``; ``hulls[i]`` its hull vertices (H, 3) in the link frame (for the table test)."""
@@ -214,15 +233,23 @@ class PandaGeometry:
         p = kin.p
         names = {p.getJointInfo(kin.body, j, physicsClientId=kin.cid)[12].decode(): j
                  for j in range(p.getNumJoints(kin.body, physicsClientId=kin.cid))}
-        self.links, self.objects, self.hulls, self.radii = [], [], [], []
+        self.links, self.objects, self.hulls, self.radii, self.planes = [], [], [], [], []
+        self.base_object = None  # the base's hull, posed where the robot stands: only a carried object is
+        # checked against it (the arm's links never reach it; the table test would find its foot)
         for name, hull in meshes.items():
             link = names.get(name, BASE_LINK)
             if link == BASE_LINK:
+                T = kin.link_poses([BASE_LINK])[0]
+                self.base_object = fcl.CollisionObject(_bvh(hull), fcl.Transform(
+                    np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])))
+                self.base_radius = float(np.linalg.norm(hull.vertices, axis=1).max())
+                self.base_origin, self.base_frame, self.base_planes = T[:3, 3].copy(), T, _planes(hull)
                 continue
             self.links.append(link)
             self.objects.append(fcl.CollisionObject(_bvh(hull), fcl.Transform()))
             self.hulls.append(np.asarray(hull.vertices, dtype=np.float64))
             self.radii.append(float(np.linalg.norm(hull.vertices, axis=1).max()))
+            self.planes.append(_planes(hull))
         self.kin = kin
 
     def place(self, q: np.ndarray | None = None) -> list[np.ndarray]:
