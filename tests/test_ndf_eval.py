@@ -180,3 +180,23 @@ def test_ensemble_reaches_both_predictors_and_bad_values_are_refused(models, tmp
                                          "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
                                          str(models["ndf.mug_place"]), "-o", str(out), *SMALL])
     assert result.exit_code == 2 and "--ensemble" in result.output and not out.exists(), result.output
+
+
+def test_a_replay_runs_the_same_scenes_on_the_recorded_predictions_and_refuses_other_scenes(models, tmp_path):
+    """`--replay RESULTS`: the models are not run; each trial takes its grasp and place from the file and the
+    simulation gives the same outcomes; a file of other scenes (another seed) is refused, naming it."""
+    first = tmp_path / "first.json"
+    args = ["eval", "ndf", "--object", "mug", "--pose", "arbitrary", "--trials", "2", "--seed", "3",
+            "--no-executed", "--device", "cpu", "--precision", "fp32", *SMALL]
+    result = CliRunner().invoke(_app(), [*args, "--grasp-model", str(models["ndf.mug_grasp"]), "--place-model",
+                                         str(models["ndf.mug_place"]), "-o", str(first)])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(_app(), [*args, "--replay", str(first), "-o", "-"])
+    assert result.exit_code == 0, result.output
+    old, new = json.loads(first.read_text())["per_trial"], json.loads(result.stdout)["per_trial"]
+    for a, b in zip(old, new):
+        for key in ("instance", "start", "T_grasp", "T_place", "grasp", "place", "penetration", "outcome"):
+            assert a[key] == b[key], key
+    assert json.loads(result.stdout)["models"]["place"]["task"] == "ndf.mug_place"  # the file's models, recorded
+    other = CliRunner().invoke(_app(), [*[a if a != "3" else "4" for a in args], "--replay", str(first), "-o", "-"])
+    assert other.exit_code != 0 and "first.json" in other.output and "seed" in other.output

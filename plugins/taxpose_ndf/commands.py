@@ -176,6 +176,10 @@ def evaluate(
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
                                      "the robot) split by `taxpose segment`'s pipeline with the task's rule, not "
                                      "the simulator's masks; records the split's precision and recall."),
+    replay: Optional[Path] = typer.Option(None, "--replay", help="Take each trial's grasp and place from this "
+                                          "earlier results.json (same object, pose, split, seed) instead of the "
+                                          "models: the simulation and the executed place run again on fixed "
+                                          "predictions, e.g. to compare pipelines."),
 ):
     """Evaluate a grasp model and a place model on the NDF benchmark (grasp, place, overall, overall_mp).
 
@@ -207,10 +211,19 @@ def evaluate(
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
-    grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
-    place_model = place_model or shipped_model(f"ndf.{object}_place")
-    info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed, ensemble).model_info
-            for k, path in (("grasp", grasp_model), ("place", place_model))}
+    if replay is not None:
+        if grasp_model or place_model or ensemble != 1 or unsegmented or noise_given(depth_noise, depth_dropout,
+                                                                                    flying_pixels):
+            raise TaxposeError("--replay", "replays the recorded predictions: no models, ensemble, noise or "
+                                           "--unsegmented with it")
+        replayed = _replayed(replay)
+        grasp_model, place_model = replayed["settings"]["grasp_model"], replayed["settings"]["place_model"]
+        info = replayed.get("models", {})
+    else:
+        grasp_model = grasp_model or shipped_model(f"ndf.{object}_grasp")
+        place_model = place_model or shipped_model(f"ndf.{object}_place")
+        info = {k: load_predictor(path, f"ndf.{object}_{k}", device, precision, seed, ensemble).model_info
+                for k, path in (("grasp", grasp_model), ("place", place_model))}
     settings = {"object": object, "pose": pose, "split": split, "trials": trials, "seed": seed,
                 "grasp_model": str(grasp_model),
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
@@ -231,6 +244,11 @@ def evaluate(
                                    "edge": noise.edge}
     if model_seed is not None:  # absent: the trials' seed, as before the option
         settings["model_seed"] = model_seed
+    if replay is not None:  # absent otherwise
+        settings["replay"] = str(replay)
+        from taxpose_ndf.evaluate import read_replay
+
+        read_replay(replay, settings)  # a mismatch fails now, before any trial
     if grasp_twins:
         settings["grasp_twins"] = True
     if unsegmented:
@@ -253,6 +271,23 @@ def evaluate(
     with atomic_write(out) as tmp:
         tmp.write_text(text)
     console.print(f"wrote {out}")
+
+
+def noise_given(*values: float) -> bool:
+    return any(v != 0.0 for v in values)
+
+
+def _replayed(path: Path) -> dict:
+    import json
+
+    from taxpose_cli.errors import TaxposeError
+
+    try:
+        old = json.loads(Path(path).read_text())
+        old["settings"]["grasp_model"], old["settings"]["place_model"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise TaxposeError(path, f"not a results.json of `taxpose eval ndf` ({err})") from None
+    return old
 
 
 def _table(console, r: dict) -> None:

@@ -11,7 +11,8 @@ With ``settings["executed"]`` (the CLI's default; off when the key is absent) a 
 carried along a planned path to T_place · T0 and released (:mod:`taxpose_ndf.execute`): the simulation is
 saved right after the grasp's lift, the teleported place runs as before, then the saved state is restored
 for the executed place, so the teleport's figures do not depend on the option.
-With ``settings["oracle"]`` the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
+With ``settings["replay"]`` (a results.json of the same scenes) each trial's recorded predictions stand in
+for the models: the simulation and the executed place run again on fixed poses. With ``settings["oracle"]`` the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
 for the two models' predictions (no checkpoints are loaded): a check of the frames and of the benchmark's
 physics, whose figures are the ceiling a model can reach.
 ``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
@@ -82,12 +83,54 @@ def _init(settings: dict) -> None:
     scene = Scene(ANCHOR[c], settings["width"], settings["height"], settings.get("protocol", DEFAULT_PROTOCOL))
     _state.update(settings=settings, scene=scene,
                   library=ObjectLibrary(c, settings["objects"]))
-    if not settings.get("oracle"):
+    if settings.get("replay"):
+        _state["replay"] = {r["trial"]: r for r in read_replay(Path(settings["replay"]), settings)}
+    elif not settings.get("oracle"):
         k = settings.get("ensemble", 1)
         _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
                                            settings["precision"], model_seed(settings), k),
                       place=load_predictor(settings["place_model"], f"ndf.{c}_place", settings["device"],
                                            settings["precision"], model_seed(settings), k))
+
+
+REPLAY_MATCH = ("object", "pose", "split", "seed", "protocol", "width", "height", "objects")
+
+
+def read_replay(path: Path, settings: dict) -> list[dict]:
+    """The trials of an earlier results.json whose predictions a replay takes (``settings["replay"]``): it must
+    have been run with the same object, pose, split, seed, protocol, cameras and objects, on at least as many
+    trials, so that each trial draws the same scene. A clear error names the file otherwise."""
+    import json
+
+    from taxpose_cli.errors import TaxposeError
+
+    try:
+        old = json.loads(Path(path).read_text())
+        trials, old_settings = old["per_trial"], old["settings"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise TaxposeError(path, f"not a results.json of `taxpose eval ndf` ({err})") from None
+    for key in REPLAY_MATCH:
+        if old_settings.get(key) != settings.get(key):
+            raise TaxposeError(path, f"was run with {key} {old_settings.get(key)!r}, this replay with "
+                                     f"{settings.get(key)!r}: its trials are other scenes")
+    if len(trials) < settings["trials"]:
+        raise TaxposeError(path, f"has {len(trials)} trials, fewer than --trials {settings['trials']}")
+    return trials
+
+
+def replay_poses(rec: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The replayed file's predicted (T_grasp, T_place) for the trial ``rec`` just drawn; an error if that
+    file's trial was another scene (instance, scale or start)."""
+    from taxpose_cli.errors import TaxposeError
+
+    old = _state["replay"].get(rec["trial"])
+    same = (old is not None and old["instance"] == rec["instance"] and old["attempts"] == rec["attempts"]
+            and np.allclose(old["start"], rec["start"], atol=1e-9) and abs(old["scale"] - rec["scale"]) < 1e-12)
+    if not same:
+        raise TaxposeError(_state["settings"]["replay"], f"trial {rec['trial']} is another scene there "
+                                                         f"({old and old['instance']}, not {rec['instance']})")
+    pose = lambda k: None if old[k] is None else np.asarray(old[k], dtype=np.float64)  # noqa: E731
+    return pose("T_grasp"), pose("T_place")
 
 
 def model_seed(settings: dict) -> int:
@@ -225,9 +268,9 @@ def run_trial(index: int) -> dict:
     obj, anchor, gripper = (sample_cloud(clouds[k], CLOUD_POINTS, rng) if usable or k == "gripper" else None
                             for k in ("object", "anchor", "gripper"))
     T_obj, H0 = scene.object_pose(), scene.robot.hand_pose()
-    oracle = oracle_poses(rec, T_obj, H0) if s.get("oracle") else None
-    T_g = oracle[0] if oracle else (_predict(_state["grasp"], gripper, obj) if usable else None)
-    T_p = oracle[1] if oracle else (_predict(_state["place"], obj, anchor) if usable else None)
+    given = oracle_poses(rec, T_obj, H0) if s.get("oracle") else (replay_poses(rec) if s.get("replay") else None)
+    T_g = given[0] if given else (_predict(_state["grasp"], gripper, obj) if usable else None)
+    T_p = given[1] if given else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_g is not None and s.get("grasp_twins"):
         from taxpose_ndf.execute import choose_grasp_twin, twin_checker
 
