@@ -200,7 +200,7 @@ def evaluate(
 
     from taxpose_cli.checkpoint import shipped_model
     from taxpose_cli.errors import TaxposeError, atomic_write, check_writable
-    from taxpose_ndf.evaluate import load_predictor, run_eval
+    from taxpose_ndf.evaluate import check_replay, load_predictor, load_replay, run_eval
     from taxpose_ndf.objects import ObjectLibrary
 
     object, pose, split, hold, protocol = object.value, pose.value, split.value, hold.value, protocol.value
@@ -212,11 +212,11 @@ def evaluate(
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
     if replay is not None:
-        if grasp_model or place_model or ensemble != 1 or unsegmented or noise_given(depth_noise, depth_dropout,
-                                                                                    flying_pixels):
+        if grasp_model or place_model or ensemble != 1 or unsegmented or (depth_noise, depth_dropout,
+                                                                          flying_pixels) != (0.0, 0.0, 0.0):
             raise TaxposeError("--replay", "replays the recorded predictions: no models, ensemble, noise or "
                                            "--unsegmented with it")
-        replayed = _replayed(replay)
+        replayed = load_replay(replay)
         grasp_model, place_model = replayed["settings"]["grasp_model"], replayed["settings"]["place_model"]
         info = replayed.get("models", {})
     else:
@@ -246,9 +246,7 @@ def evaluate(
         settings["model_seed"] = model_seed
     if replay is not None:  # absent otherwise
         settings["replay"] = str(replay)
-        from taxpose_ndf.evaluate import read_replay
-
-        read_replay(replay, settings)  # a mismatch fails now, before any trial
+        check_replay(replayed, replay, settings)  # a mismatch fails now, before any trial
     if grasp_twins:
         settings["grasp_twins"] = True
     if unsegmented:
@@ -271,23 +269,6 @@ def evaluate(
     with atomic_write(out) as tmp:
         tmp.write_text(text)
     console.print(f"wrote {out}")
-
-
-def noise_given(*values: float) -> bool:
-    return any(v != 0.0 for v in values)
-
-
-def _replayed(path: Path) -> dict:
-    import json
-
-    from taxpose_cli.errors import TaxposeError
-
-    try:
-        old = json.loads(Path(path).read_text())
-        old["settings"]["grasp_model"], old["settings"]["place_model"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise TaxposeError(path, f"not a results.json of `taxpose eval ndf` ({err})") from None
-    return old
 
 
 def _table(console, r: dict) -> None:

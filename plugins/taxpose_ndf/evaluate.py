@@ -84,7 +84,8 @@ def _init(settings: dict) -> None:
     _state.update(settings=settings, scene=scene,
                   library=ObjectLibrary(c, settings["objects"]))
     if settings.get("replay"):
-        _state["replay"] = {r["trial"]: r for r in read_replay(Path(settings["replay"]), settings)}
+        path = Path(settings["replay"])
+        _state["replay"] = {r["trial"]: r for r in check_replay(load_replay(path), path, settings)}
     elif not settings.get("oracle"):
         k = settings.get("ensemble", 1)
         _state.update(grasp=load_predictor(settings["grasp_model"], f"ndf.{c}_grasp", settings["device"],
@@ -96,26 +97,33 @@ def _init(settings: dict) -> None:
 REPLAY_MATCH = ("object", "pose", "split", "seed", "protocol", "width", "height", "objects")
 
 
-def read_replay(path: Path, settings: dict) -> list[dict]:
-    """The trials of an earlier results.json whose predictions a replay takes (``settings["replay"]``): it must
-    have been run with the same object, pose, split, seed, protocol, cameras and objects, on at least as many
-    trials, so that each trial draws the same scene. A clear error names the file otherwise."""
+def load_replay(path: Path) -> dict:
+    """An earlier results.json of `taxpose eval ndf`, for ``--replay``; a clear error names a file that is not one."""
     import json
 
     from taxpose_cli.errors import TaxposeError
 
     try:
         old = json.loads(Path(path).read_text())
-        trials, old_settings = old["per_trial"], old["settings"]
+        old["per_trial"], old["settings"]["grasp_model"], old["settings"]["place_model"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise TaxposeError(path, f"not a results.json of `taxpose eval ndf` ({err})") from None
+    return old
+
+
+def check_replay(old: dict, path: Path, settings: dict) -> list[dict]:
+    """The trials of the replayed results ``old`` (read from ``path``): it must have been run with the same
+    object, pose, split, seed, protocol, cameras and objects, on at least as many trials, so that each trial
+    draws the same scene. A clear error names the file otherwise."""
+    from taxpose_cli.errors import TaxposeError
+
     for key in REPLAY_MATCH:
-        if old_settings.get(key) != settings.get(key):
-            raise TaxposeError(path, f"was run with {key} {old_settings.get(key)!r}, this replay with "
+        if old["settings"].get(key) != settings.get(key):
+            raise TaxposeError(path, f"was run with {key} {old['settings'].get(key)!r}, this replay with "
                                      f"{settings.get(key)!r}: its trials are other scenes")
-    if len(trials) < settings["trials"]:
-        raise TaxposeError(path, f"has {len(trials)} trials, fewer than --trials {settings['trials']}")
-    return trials
+    if len(old["per_trial"]) < settings["trials"]:
+        raise TaxposeError(path, f"has {len(old['per_trial'])} trials, fewer than --trials {settings['trials']}")
+    return old["per_trial"]
 
 
 def replay_poses(rec: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
