@@ -126,6 +126,11 @@ results/ndf_$(1)_%.json: $(call ndf_model,$(1),grasp) $(call ndf_model,$(1),plac
 	--grasp-model $(call ndf_model,$(1),grasp) --place-model $(call ndf_model,$(1),place) -o $$@
 endef
 $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
+# the executed place run again on the recorded predictions of results/ndf_<object>_<pose>.json (issue 19: a
+# change to the pipeline measured on fixed poses, no model run)
+results/executed/ndf_%_replay.json: results/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay $< -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \
