@@ -211,11 +211,8 @@ def evaluate(
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
+    models_given = grasp_model is not None or place_model is not None
     if replay is not None:
-        if grasp_model or place_model or ensemble != 1 or unsegmented or (depth_noise, depth_dropout,
-                                                                          flying_pixels) != (0.0, 0.0, 0.0):
-            raise TaxposeError("--replay", "replays the recorded predictions: no models, ensemble, noise or "
-                                           "--unsegmented with it")
         replayed = load_replay(replay)
         grasp_model, place_model = replayed["settings"]["grasp_model"], replayed["settings"]["place_model"]
         info = replayed.get("models", {})
@@ -245,6 +242,9 @@ def evaluate(
     if model_seed is not None:  # absent: the trials' seed, as before the option
         settings["model_seed"] = model_seed
     if replay is not None:  # absent otherwise
+        if models_given or ensemble != 1 or unsegmented or noise.active:
+            raise TaxposeError("--replay", "replays the recorded predictions: no models, ensemble, noise or "
+                                           "--unsegmented with it")
         settings["replay"] = str(replay)
         check_replay(replayed, replay, settings)  # a mismatch fails now, before any trial
     if grasp_twins:

@@ -12,8 +12,8 @@ carried along a planned path to T_place · T0 and released (:mod:`taxpose_ndf.ex
 saved right after the grasp's lift, the teleported place runs as before, then the saved state is restored
 for the executed place, so the teleport's figures do not depend on the option.
 With ``settings["replay"]`` (a results.json of the same scenes) each trial's recorded predictions stand in
-for the models: the simulation and the executed place run again on fixed poses. With ``settings["oracle"]`` the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
-for the two models' predictions (no checkpoints are loaded): a check of the frames and of the benchmark's
+for the models: the simulation and the executed place run again on fixed poses. With ``settings["oracle"]``
+the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in for the two models' predictions (no checkpoints are loaded): a check of the frames and of the benchmark's
 physics, whose figures are the ceiling a model can reach.
 ``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
 picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.

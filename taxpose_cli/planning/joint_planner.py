@@ -94,17 +94,17 @@ class ArmChecker:
         from the cameras is a little larger than the object, and the fingers' neighbours may graze it."""
         if self.held is None:
             return []
-        touching = self._object_contacts(self.geo.place(np.asarray(q, dtype=np.float64)), first=False)
+        frames = self.geo.place(np.asarray(q, dtype=np.float64))
+        touching = self._object_contacts(frames, self.object_motion(), first=False)
         self.object_links = [i for i in self.object_links if f"link {self.geo.links[i]}" not in touching]
         self.object_base = self.object_base and "base" not in touching
         return touching
 
-    def _object_contacts(self, frames: list[np.ndarray], first: bool) -> list[str]:
+    def _object_contacts(self, frames: list[np.ndarray], M: np.ndarray, first: bool) -> list[str]:
         """The arm's links (and base) that the carried object touches, the links at ``frames`` (the
-        geometry's :meth:`~PandaGeometry.place`)."""
+        geometry's :meth:`~PandaGeometry.place`) and the object moved by ``M`` (:meth:`object_motion`)."""
         import fcl
 
-        M = self.object_motion()
         self.held._place(M)
         obj = self.held._action_obj
         c = M[:3, :3] @ self.held._action_centre + M[:3, 3]
@@ -175,13 +175,14 @@ class ArmChecker:
                 found.append(f"links {self.geo.links[a]}-{self.geo.links[b]}")
                 if first:
                     return found
-        if self.held is not None and self.object_scene and self.held.in_collision(self.object_motion()):
+        if self.held is None:
+            return found
+        M = self.object_motion()
+        if self.object_scene and self.held.in_collision(M):
             found.append("object")
             if first:
                 return found
-        if self.held is not None:
-            found += [f"object: {what}" for what in self._object_contacts(frames, first)]
-        return found
+        return found + [f"object: {what}" for what in self._object_contacts(frames, M, first)]
 
     def without_object(self) -> "ArmChecker":
         """The same checks less the carried object's against the anchor and the table, which a final approach
