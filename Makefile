@@ -41,8 +41,11 @@ install: system-deps
 system-deps:
 	@sh scripts/system_deps.sh
 
+# The suite on every core, one process a core and one torch thread a process (the CLI tests' subprocesses
+# inherit it): 13 min on 2 cores without AMX, where one process took 34 (beside an evaluation).
+TEST_WORKERS ?= auto
 test: install
-	$(PYTHON) -m pytest -q
+	OMP_NUM_THREADS=1 $(PYTHON) -m pytest -q -n $(TEST_WORKERS)
 
 check-fresh:
 	PYTHON=$(PYTHON) bash scripts/check_fresh.sh
@@ -128,9 +131,13 @@ endef
 $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # the executed place run again on the recorded predictions of results/ndf_<object>_<pose>.json (issue 19: a
 # change to the pipeline measured on fixed poses, no model run)
-results/executed/ndf_%_replay.json: results/ndf_%.json
+# (Table 8's Overall_mp: the default hold, the fingers alone; and the constraint hold beside it)
+results/executed/ndf_%_friction.json: results/ndf_%.json
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay $< -o $@
+	--replay $< --hold friction -o $@
+results/executed/ndf_%_constraint.json: results/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay $< --hold constraint -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \

@@ -8,7 +8,8 @@ from taxpose_cli import bench
 
 
 def test_quick_bench_passes_its_accuracy_check_and_prints_the_bench_line(capsys):
-    rc = bench.main(["--quick", "--precisions", "fp32,bf16", "--threads", "2"])
+    # one thread: the suite runs one process a core (make test)
+    rc = bench.main(["--quick", "--precisions", "fp32,bf16", "--threads", "1"])
     out = capsys.readouterr().out.strip().splitlines()
     assert rc == 0, "\n".join(out)
     m = re.fullmatch(r"bench: train_step_s=([\d.]+) infer_ms=([\d.]+) peak_rss_mb=(\d+)", out[-1])

@@ -68,7 +68,7 @@ def _check_counts(r: dict) -> None:
 def test_oracle_mug_places_are_carried_there_and_hang():
     """Two seeded upright mugs, grasped, carried along planned paths to the demo pose,
     released: they hang on the peg, where the frames put them; a trial run again gives the same record."""
-    records, r = _run(_settings(), [0, 2, 0])
+    records, r = _run({**_settings(), "hold": "constraint"}, [0, 2, 0])  # no slip: the frames alone decide
     again = records.pop()
     r = E.summarize(records, {**_settings(), "trials": 2})
     drop = lambda rec: {**rec, "seconds": 0, "executed": {**rec["executed"], "seconds": 0,  # noqa: E731
@@ -88,12 +88,22 @@ def test_oracle_mug_places_are_carried_there_and_hang():
 def test_the_planned_arm_carries_the_oracle_mug_with_every_link_checked():
     """arm="planned" (the CLI's default): the carry is a joint-space plan whose every configuration keeps the
     links off the reconstructed rack, the table and the shoulder; the mug still hangs."""
-    records, r = _run({**_settings(), "arm": "planned"}, [0])
+    records, r = _run({**_settings(), "arm": "planned", "hold": "constraint"}, [0])
     mp = records[0]["executed"]
     assert mp["kind"] == "success" and mp["carry"] == "planned", mp
     assert mp["arm_plan"]["status"] == "success" and mp["arm_plan"]["checks"] > 0 and mp["carry_checks"] > 0
     assert mp["plan"]["status"] == "success" and mp["goal_error"] < 0.01
     assert r["executed"]["arm"] == "planned"
+
+
+def test_the_default_hold_is_the_fingers_alone_and_they_carry_the_oracle_mug_to_the_peg():
+    """hold="friction" (the default): no constraint while carried, the gear-coupled fingers alone. The oracle's
+    upright mug stays in them along the planned carry (it may turn in them a little) and hangs on the peg."""
+    records, r = _run({**_settings(), "arm": "planned"}, [0])
+    mp = records[0]["executed"]
+    assert mp["hold"] == "friction" and r["executed"]["hold"] == "friction"
+    assert mp["kind"] == "success" and mp["held"] and mp["strict"], mp
+    assert 0 < mp["slip"] < 0.05 and mp["goal_error"] < 0.05  # not welded to the hand: it moves a little
 
 
 def test_oracle_bowl_demo_target_is_executed():
@@ -147,7 +157,7 @@ def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     _check_counts(r)
-    assert r["settings"]["executed"] is True and r["settings"]["hold"] == "constraint"
+    assert r["settings"]["executed"] is True and r["settings"]["hold"] == "friction"
     assert "overall_mp" in result.output
     result = _invoke(models, out, "--no-executed")
     assert result.exit_code == 0, result.output

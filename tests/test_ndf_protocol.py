@@ -85,7 +85,10 @@ def test_an_oracle_grasp_held_by_the_fingers_passes():
         T_hand = grasp_target(asset, asset.geometry, start.scale, scene.object_pose())
         result = run_grasp(scene, T_hand, hold)
         assert result.grasp and result.lift, result
-        assert scene.p.getNumConstraints(physicsClientId=scene.cid) == 0  # the hold was released
+        p, cid = scene.p, scene.cid
+        left = [p.getConstraintUniqueId(i, physicsClientId=cid) for i in range(p.getNumConstraints(physicsClientId=cid))]
+        assert hold not in left  # the hold was released; what remains is the fingers' gear
+        assert [p.getConstraintInfo(c, physicsClientId=cid)[4] for c in left] == [p.JOINT_GEAR]
         assert scene.object_pose()[2, 3] > TABLE_TOP + 0.1  # carried by the fingers, not lying on anything
     finally:
         scene.close()

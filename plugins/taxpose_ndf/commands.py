@@ -155,8 +155,8 @@ def evaluate(
                                        "and release it (Overall_mp); costs ~3 s a trial."),
     ensemble: int = typer.Option(1, "--ensemble", help="Each prediction combines K farthest-point subsets "
                                  "(as `taxpose predict --ensemble`)."),
-    hold: Hold = typer.Option(Hold.constraint, "--hold", help="How the hand holds the object while carrying it: "
-                              "constraint (a fixed joint, as NDF) or friction (the fingers alone)."),
+    hold: Hold = typer.Option(Hold.friction, "--hold", help="How the hand holds the object while carrying it: "
+                              "friction (the fingers alone) or constraint (a fixed joint, as NDF)."),
     arm: ArmPlanning = typer.Option(ArmPlanning.planned, "--arm", help="The executed place's arm motion: planned "
                                     "(OMPL in the Panda's joint space, every link and the object collision-checked) "
                                     "or follow (the hand follows the object's SE(3) path by IK, the arm unchecked)."),

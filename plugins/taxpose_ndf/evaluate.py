@@ -310,7 +310,7 @@ def run_trial(index: int) -> dict:
             resume_after_grasp(scene)
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM),
-                                    ExecuteSettings(hold=s.get("hold", "constraint"),
+                                    ExecuteSettings(hold=s.get("hold", "friction"),
                                                     arm=s.get("arm", "follow"))).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
@@ -417,7 +417,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             overall_mp_strict=mean(g & np.array([bool(r["place_mp"] and r["executed"]["strict"]) for r in records])),
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
-            executed={"attempted": len(tried), "hold": settings.get("hold", "constraint"),
+            executed={"attempted": len(tried), "hold": settings.get("hold", "friction"),
                       "arm": settings.get("arm", "follow"),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
@@ -432,8 +432,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
                         "no_path), unreachable (no continuous IK solution for the arm, or none at the goal), "
                         "dropped (not in the fingers at the end of the carry), falls (touched the anchor after "
                         "the release, then left it or touched the table or floor), misses (never touched it)",
-            executed="attempted: trials with a grasp; hold: constraint (a fixed hand-object joint while carried) "
-                     "or friction (the fingers alone); seconds_mean, steps_mean: per attempted trial")
+            executed="attempted: trials with a grasp; hold: friction (the fingers alone) or constraint (a fixed "
+                     "hand-object joint while carried); seconds_mean, steps_mean: per attempted trial")
     return out
 
 

@@ -35,9 +35,9 @@ or a straight joint-space line where no IK solution is continuous along it, and 
 collision-checked: the simulation then finds the arm's collisions with the table and the rack.
 
 Execute (:func:`run_executed_place`): joint position control, step-based speeds, the fingers closing with
-velocity control and force 50 throughout; with ``hold="constraint"`` (the default, as NDF does) a fixed
-hand-object constraint also holds the object while it is carried (friction alone lets it slip; ``hold =
-"friction"`` measures that). Then release (drop the constraint, open the fingers), move the hand 0.10 m back
+velocity control and force 50 throughout; with ``hold="friction"`` (the default) the fingers alone hold the
+object while it is carried; ``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for
+comparison. Then release (drop any constraint, open the fingers), move the hand 0.10 m back
 along its approach axis with the robot-object collisions off (as NDF does), turn them back on and simulate
 960 steps. Outcome kinds: success, the three planner statuses, the arm's three, dropped (not in the fingers at
 the end of the carry), falls (touched the anchor after the release, then left it or touched the table or
@@ -76,9 +76,8 @@ class ExecuteSettings:
     # the teleport's "penetrates"): a contact goal is ~4-5 mm in them (their slabs are ~4 mm thick a side)
     reach: float = 0.01  # the largest IK error (m + 0.1 rad) along the path before it counts as unreachable
     jump: float = 0.5  # the most any joint may move (rad) between consecutive path poses
-    hold: str = "constraint"  # constraint (a fixed hand-object joint while carried, as NDF) or friction (the
-    # fingers alone: the 10 g object turns in them as the hand tilts it, 1-13 cm + 0.1 rad of slip, and half
-    # the arbitrary-pose oracle places fail on the slip alone)
+    hold: str = "friction"  # friction (the gear-coupled fingers alone, force 50) or constraint (a fixed
+    # hand-object joint while carried, as NDF: it cannot slip or be knocked out, kept for comparison)
     carry_speed: float = 0.2  # m/s of the hand along the planned path
     approach_speed: float = 0.1  # m/s along the final approach
     turn_speed: float = 1.0  # rad/s at most

@@ -15,6 +15,7 @@ from taxpose_cli.planning.panda import (ARM, FINGER_OPEN, FINGERS, GRASP_OFFSET,
                                         UPPER, PandaKinematics, pose_error)
 
 CLOSE_FORCE, CLOSE_STEPS = 50.0, 192  # velocity control, 0.8 s
+FINGER_GEAR_FORCE = 1000.0  # the fingers' coupling: more than both motors (2 x 50 N) can break
 # The parked hand: pointing down, fingers along world x, above the scene's back-left corner, in view of
 # all four cameras (its cloud is the grasp task's action cloud at evaluation).
 PARK_HAND = np.array([[0.0, 1.0, 0.0, 0.35], [1.0, 0.0, 0.0, 0.32], [0.0, 0.0, -1.0, 1.36], [0, 0, 0, 1]])
@@ -32,6 +33,15 @@ class Robot(PandaKinematics):
             # stiffer pads than the URDF's soft contact (30000 N/m), which lets the fingers sink into the object
             p.changeDynamics(self.body, f, lateralFriction=1.0, contactStiffness=1e6, contactDamping=1e3,
                              physicsClientId=cid)
+        # The hand's two fingers move as one, mirrored, as the real hand's do. The original benchmark's gripper
+        # couples them with a gear constraint too (airobot's FrankaGripperPybullet: ratio -1, erp 0.1, force
+        # 50, one finger driven). Both fingers are driven here (force 50 each), so the coupling must be
+        # stronger than both motors: at 50 one finger still ran to its closed limit while the other stood on
+        # the object. Driven apart, the held object crept out of the pads as the hand turned.
+        gear = p.createConstraint(self.body, FINGERS[0], self.body, FINGERS[1], jointType=p.JOINT_GEAR,
+                                  jointAxis=[1, 0, 0], parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0],
+                                  physicsClientId=cid)
+        p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=FINGER_GEAR_FORCE, physicsClientId=cid)
         self.park()
 
     # -- state ------------------------------------------------------------------------------------
