@@ -42,7 +42,7 @@ system-deps:
 	@sh scripts/system_deps.sh
 
 # The suite on every core, one process a core and one torch thread a process (the CLI tests' subprocesses
-# inherit it): 13 min on 2 cores without AMX, where one process took 34 (beside an evaluation).
+# inherit it): 10-13 min on 2 cores without AMX, where one process took 34 (beside an evaluation).
 TEST_WORKERS ?= auto
 test: install
 	OMP_NUM_THREADS=1 $(PYTHON) -m pytest -q -n $(TEST_WORKERS)
