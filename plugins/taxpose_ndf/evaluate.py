@@ -39,7 +39,7 @@ from taxpose_cli.geometry import apply_transform
 
 from taxpose_ndf.checks import TILT_BINS, run_grasp, run_place, sample_start, start_object, start_tilt_deg, tilt_bin
 from taxpose_ndf.demos import ANCHOR
-from taxpose_ndf.execute import EXECUTED_KINDS
+from taxpose_ndf.execute import EXECUTED_KINDS, ExecuteSettings
 from taxpose_ndf.scene import CLOUD_POINTS, DEFAULT_PROTOCOL, sample_cloud
 
 THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)
@@ -249,7 +249,7 @@ def draw_trial(index: int):
 
 
 def run_trial(index: int) -> dict:
-    from taxpose_ndf.execute import ExecuteSettings, resume_after_grasp, run_executed_place
+    from taxpose_ndf.execute import resume_after_grasp, run_executed_place
 
     t0 = time.perf_counter()
     s, scene = _state["settings"], _state["scene"]
@@ -310,7 +310,7 @@ def run_trial(index: int) -> dict:
             resume_after_grasp(scene)
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM),
-                                    ExecuteSettings(hold=s.get("hold", "friction"),
+                                    ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold),
                                                     arm=s.get("arm", "follow"))).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
@@ -417,7 +417,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             overall_mp_strict=mean(g & np.array([bool(r["place_mp"] and r["executed"]["strict"]) for r in records])),
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
-            executed={"attempted": len(tried), "hold": settings.get("hold", "friction"),
+            executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
                       "arm": settings.get("arm", "follow"),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
