@@ -138,6 +138,10 @@ results/executed/ndf_%_friction.json: results/ndf_%.json
 results/executed/ndf_%_constraint.json: results/ndf_%.json
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay $< --hold constraint -o $@
+# ... and with the grasp chosen among its twins (the flip; a bottle's spins about its fitted axis), the fingers alone
+results/executed/ndf_%_twins.json: results/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay $< --hold friction --grasp-twins -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \

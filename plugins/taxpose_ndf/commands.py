@@ -169,8 +169,12 @@ def evaluate(
     flying_pixels: float = typer.Option(0.0, "--flying-pixels", help="Fraction of depth-edge pixels that fly: their "
                                         "depth blended toward the neighbour's across the edge."),
     grasp_twins: bool = typer.Option(False, "--grasp-twins/--no-grasp-twins", help="Grasp the predicted hand "
-                                     "pose or its twin turned 180° about the approach axis, whichever the arm "
-                                     "reaches better at pre-grasp, grasp, lift, pre-place and place."),
+                                     "pose or a twin (turned 180° about the approach axis; a bottle's also spun "
+                                     "about its axis), whichever the arm reaches better at pre-grasp, grasp, "
+                                     "lift, pre-place and place."),
+    grasp_spins: Optional[int] = typer.Option(None, "--grasp-spins", min=0, help="With --grasp-twins, a bottle's "
+                                              "grasp is spun about the bottle's axis (fitted to its cloud) in this "
+                                              "many equal steps (default 8: every 45°; 0 or 1: the flip only)."),
     save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
                                                "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
@@ -249,6 +253,8 @@ def evaluate(
         check_replay(replayed, replay, settings)  # a mismatch fails now, before any trial
     if grasp_twins:
         settings["grasp_twins"] = True
+        if grasp_spins is not None:
+            settings["grasp_spins"] = grasp_spins
     if unsegmented:
         settings["unsegmented"] = True
     if save_scenes:

@@ -17,8 +17,10 @@ the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
 physics, whose figures are the ceiling a model can reach.
 ``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
 picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.
-With ``settings["grasp_twins"]`` the predicted hand pose or its twin turned 180° about the approach axis is
-grasped, whichever the arm reaches better (:func:`taxpose_ndf.execute.choose_grasp_twin`; recorded per trial).
+With ``settings["grasp_twins"]`` the predicted hand pose or one of its twins is grasped, whichever the arm
+reaches better (:func:`taxpose_ndf.execute.choose_grasp_twin`; recorded per trial): its turn by 180° about the
+approach axis and, for a bottle, both spun about the bottle's axis as fitted to the cameras' cloud of it
+(``settings["grasp_spins"]`` steps, default SPINS; 0 or 1: no spins).
 Each trial records ``start_tilt_deg``, the angle between the object's own up axis and world +z at the start;
 the summary gives success by 30° start-tilt bins (``by_start_tilt``).
 Sensor realism: ``settings["depth_noise"]`` (the fields of :class:`taxpose_cli.sensor.DepthNoise`) corrupts every
@@ -280,10 +282,17 @@ def run_trial(index: int) -> dict:
     T_g = given[0] if given else (_predict(_state["grasp"], gripper, obj) if usable else None)
     T_p = given[1] if given else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_g is not None and s.get("grasp_twins"):
-        from taxpose_ndf.execute import choose_grasp_twin, twin_checker
+        from taxpose_ndf.execute import (AXIS_RESIDUAL, REVOLUTION, SPINS, axis_of_revolution, choose_grasp_twin,
+                                         twin_checker)
 
+        axis, spins = None, s.get("grasp_spins", SPINS)
+        if s["object"] in REVOLUTION and spins > 1 and usable:  # the axis from what the cameras saw, not the simulator
+            axis = axis_of_revolution(clouds["object"], REVOLUTION[s["object"]])
+            if axis["residual"] > AXIS_RESIDUAL:
+                rec["grasp_axis_refused"], axis = axis["residual"], None
         H, rec["grasp_twin"] = choose_grasp_twin(scene.robot, T_g @ H0, T_p, scene.anchor,
-                                                 checker=twin_checker() if s.get("arm") == "planned" else None)
+                                                 checker=twin_checker() if s.get("arm") == "planned" else None,
+                                                 axis=axis, spins=spins)
         T_g = H @ np.linalg.inv(H0)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}

@@ -196,6 +196,83 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
 HAND_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])  # the hand turned 180° about its approach axis: the same grasp
 TWIN_POSES = ("pre_grasp", "grasp", "lift", "pre_place", "place")
 TIE_RAD = 0.05  # margins closer than this are a tie
+SAFE_MARGIN = 0.2  # rad: a twin reaching every pose with this much joint-limit margin is taken as it is
+SPINS = 8  # a body of revolution's grasp spun about its axis in SPINS equal steps (every 45°), each also flipped
+REVOLUTION = {"bottle": "most"}  # bodies of revolution whose grasps are spun: the axis starts as the cloud's axis of
+# most spread (a bottle: taller than wide), refined by circles fitted to slices. Bowls are bodies of revolution
+# too, but their axis from the cameras' cloud was 1-12° off (8 arbitrary test trials; the bottle's: <= 0.3°
+# and 2 mm), and a spun rim grasp 5 mm off the rim misses: a bowl's grasp gets the flip only
+AXIS_SLICES = 12  # slices along the axis, each fitted with a circle
+AXIS_RESIDUAL = 0.004  # m: a cloud whose points lie farther than this (RMS) from their slices' circles is not
+# a body of revolution, and its grasp is not spun
+
+
+def axis_of_revolution(cloud: np.ndarray, spread: str, rounds: int = 3) -> dict:
+    """The axis of a body of revolution seen as ``cloud`` (N, 3), world: a line (``point``, unit
+    ``direction``) and the RMS distance (m) of the points from the circles that the slices across it fit
+    (``residual``; small for a body of revolution, also seen from one side). Starts from the principal axis
+    of ``spread`` ("least" or "most") spread through the centroid; each round cuts the cloud into AXIS_SLICES
+    slices of equal count along the axis, fits a circle to each slice in the plane across the axis (Kasa's
+    algebraic fit: x² + y² = 2 a x + 2 b y + c), and takes the least-squares line through the circles'
+    centres as the new axis. The direction's sign is arbitrary."""
+    P = np.asarray(cloud, dtype=float)
+    centre = P.mean(0)
+    w, V = np.linalg.eigh(np.cov((P - centre).T))
+    axis = V[:, 0] if spread == "least" else V[:, 2]
+    residual = np.inf
+    for _ in range(rounds):
+        u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axis, u)
+        h = (P - centre) @ axis
+        xy = np.stack([(P - centre) @ u, (P - centre) @ v], 1)
+        centres, weights, sq = [], [], []
+        for part in np.array_split(np.argsort(h), AXIS_SLICES):
+            if len(part) < 10:
+                continue
+            x, y = xy[part, 0], xy[part, 1]
+            A = np.stack([2 * x, 2 * y, np.ones_like(x)], 1)
+            (a, b, c), *_ = np.linalg.lstsq(A, x**2 + y**2, rcond=None)
+            r = math.sqrt(max(c + a * a + b * b, 0.0))
+            sq.append((np.hypot(x - a, y - b) - r) ** 2)
+            centres.append(centre + a * u + b * v + h[part].mean() * axis)
+            weights.append(len(part))
+        C, wts = np.array(centres), np.array(weights, dtype=float)
+        mid = (C * wts[:, None]).sum(0) / wts.sum()
+        _, _, Vt = np.linalg.svd((C - mid) * np.sqrt(wts)[:, None], full_matrices=False)
+        axis = Vt[0] if Vt[0] @ axis >= 0 else -Vt[0]
+        centre = mid
+        residual = float(np.sqrt(np.concatenate(sq).mean()))
+    return {"point": centre, "direction": axis, "residual": residual}
+
+
+def spin_about(axis: dict, angle: float) -> np.ndarray:
+    """The world motion (4, 4) turning by ``angle`` (rad) about the line ``axis`` (:func:`axis_of_revolution`)."""
+    k = np.asarray(axis["direction"], dtype=float)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = axis["point"] - R @ axis["point"]
+    return T
+
+
+def grasp_twins(H_grasp: np.ndarray, axis: dict | None = None,
+                spins: int = SPINS) -> list[tuple[float, bool, np.ndarray]]:
+    """The hand poses equally right as the grasp ``H_grasp`` (4, 4, world): (spin in degrees, flipped, pose).
+    The prediction first, then its flip (turned 180° about the approach axis; the Panda hand is symmetric under
+    it); given a body of revolution's ``axis`` (:func:`axis_of_revolution`), the two spun about it by each
+    multiple of 360°/``spins``, the smaller spins first. A spun grasp holds the object where the prediction
+    would if the object were turned the other way about its axis, which does not change a body of revolution."""
+    out = [(0.0, False, H_grasp), (0.0, True, H_grasp @ HAND_FLIP)]
+    if axis is not None and spins > 1:
+        steps = sorted(range(1, spins), key=lambda k: (min(k, spins - k), k > spins - k))
+        for k in steps:
+            S = spin_about(axis, 2 * math.pi * k / spins)
+            deg = 360.0 * k / spins
+            deg = deg if deg <= 180 else deg - 360
+            out += [(deg, False, S @ H_grasp), (deg, True, S @ H_grasp @ HAND_FLIP)]
+    return out
 
 
 def twin_poses(H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str) -> dict[str, np.ndarray]:
@@ -215,11 +292,17 @@ def twin_poses(H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str) -> 
 
 
 def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, anchor: str,
-                      reach: float = 1e-3, checker=None) -> tuple[np.ndarray, dict]:
-    """Of the predicted hand pose and its twin turned 180° about the approach axis (the Panda hand is
-    symmetric under it), the one whose poses (:func:`twin_poses`) the arm reaches: most poses with an IK
-    solution within ``reach`` (m + 0.1 rad) inside the joint limits first, then the largest joint-limit margin
-    (rad, the least over the poses and joints). Ties (margins within TIE_RAD) keep the prediction. With an
+                      reach: float = 1e-3, checker=None, axis: dict | None = None, spins: int = SPINS,
+                      safe_margin: float = SAFE_MARGIN) -> tuple[np.ndarray, dict]:
+    """Of the predicted hand pose and its twins (:func:`grasp_twins`: its flip; with a body of revolution's
+    ``axis``, both spun about it), one whose poses (:func:`twin_poses`) the arm reaches: a pose is reached by an
+    IK solution within ``reach`` (m + 0.1 rad) inside the joint limits, its margin the least distance (rad) of
+    its joints from their limits. In :func:`grasp_twins`' order (the prediction first, then the smaller spins),
+    the first twin that reaches all its poses with ``safe_margin`` to spare is taken, and the rest are not tried;
+    with none, the one that reaches most poses, then with the largest margin (a later twin must beat the best so
+    far by more than TIE_RAD, so ties keep the earlier). A prediction the arm can carry out is thus kept: on 6
+    arbitrary bottle trials, moving to the twin of largest margin when the prediction was reachable turned 2
+    successes into a drop and a fall, the hand holding the bottle another way through the carry. With an
     ``ArmChecker`` (``checker``: the table and the arm's own links, :func:`twin_checker`) a pose counts as
     reached only by a configuration that keeps the arm off them (the first free one of
     ``Robot.configurations``). Kinematic: the arm is put back. Returns (the chosen hand pose, a record for
@@ -230,8 +313,11 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     q_now = robot.joints()
     lo, hi = np.array(LOWER), np.array(UPPER)
     record = {"twins": [], "arm_checked": checker is not None}
+    if axis is not None:
+        record["axis"] = {k: (np.asarray(v).tolist() if k != "residual" else v) for k, v in axis.items()}
+    twins = grasp_twins(H_grasp, axis, spins)
     best, best_key = 0, None
-    for i, H in enumerate((H_grasp, H_grasp @ HAND_FLIP)):
+    for i, (deg, flipped, H) in enumerate(twins):
         reached, margin = {}, np.inf
         for name, P in twin_poses(H, T_place, anchor).items():
             if checker is None:
@@ -244,13 +330,17 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
             if found:
                 margin = min(margin, float(np.min(np.minimum(found[0] - lo, hi - found[0]))))
         key = (sum(reached.values()), margin if np.isfinite(margin) else -1.0)
-        record["twins"].append({"reached": reached, "margin_rad": key[1]})
+        record["twins"].append({"spin_deg": deg, "flipped": flipped, "reached": reached, "margin_rad": key[1]})
         if best_key is None or key[0] > best_key[0] or (key[0] == best_key[0] and key[1] > best_key[1] + TIE_RAD):
             best, best_key = i, key
+        if all(reached.values()) and key[1] >= safe_margin:
+            best = i
+            break
     robot.restore_state(saved)
     robot.hold_still()
     record["chosen"] = best
-    return (H_grasp if best == 0 else H_grasp @ HAND_FLIP), record
+    record["chosen_spin_deg"], record["chosen_flipped"] = twins[best][0], twins[best][1]
+    return twins[best][2], record
 
 
 def twin_checker():
