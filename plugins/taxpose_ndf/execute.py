@@ -305,8 +305,8 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     successes into a drop and a fall, the hand holding the bottle another way through the carry. With an
     ``ArmChecker`` (``checker``: the table and the arm's own links, :func:`twin_checker`) a pose counts as
     reached only by a configuration that keeps the arm off them (the first free one of
-    ``Robot.configurations``). Kinematic: the arm is put back. Returns (the chosen hand pose, a record for
-    results.json)."""
+    ``Robot.configurations``, searched from the previous pose's, where the arm would come from). Kinematic: the
+    arm is put back. Returns (the chosen hand pose, a record for results.json)."""
     from taxpose_ndf.robot import LOWER, UPPER
 
     saved = robot.save_state()
@@ -318,16 +318,19 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     twins = grasp_twins(H_grasp, axis, spins)
     best, best_key = 0, None
     for i, (deg, flipped, H) in enumerate(twins):
-        reached, margin = {}, np.inf
+        reached, margin, q_prev = {}, np.inf, q_now
+        robot.set_joints(q_now, fingers=None)
         for name, P in twin_poses(H, T_place, anchor).items():
+            # each pose's IK starts where the arm would be, at the previous pose's solution
             if checker is None:
                 q, err = robot.ik(P)
                 found = [q] if err <= reach else []
             else:
-                robot.set_joints(q_now, fingers=None)
-                found = [q for q in robot.configurations(P, q_now, 4)[0] if not checker.in_collision(q)][:1]
+                robot.set_joints(q_prev, fingers=None)
+                found = [q for q in robot.configurations(P, q_prev, 4)[0] if not checker.in_collision(q)][:1]
             reached[name] = bool(found)
             if found:
+                q_prev = found[0]
                 margin = min(margin, float(np.min(np.minimum(found[0] - lo, hi - found[0]))))
         key = (sum(reached.values()), margin if np.isfinite(margin) else -1.0)
         record["twins"].append({"spin_deg": deg, "flipped": flipped, "reached": reached, "margin_rad": key[1]})
@@ -344,8 +347,10 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
 
 
 def twin_checker():
-    """The grasp chooser's ArmChecker: the scene's table top and the arm's own links (the anchor and the
-    object are not meshed yet when the grasp is chosen)."""
+    """The grasp chooser's ArmChecker: the scene's table top and the arm's own links. Not the anchor: the hand
+    at the place is where the predicted grasp puts it, not where the object ends up held, and with the
+    anchor's reconstruction checked too (on the first 30 arbitrary bottle trials) as many carries touched
+    the slab (6) as without it."""
     from taxpose_cli.planning.joint_planner import ArmChecker
 
     if "twin" not in _GEOMETRY:
