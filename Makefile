@@ -130,18 +130,19 @@ results/ndf_$(1)_%.json: $(call ndf_model,$(1),grasp) $(call ndf_model,$(1),plac
 endef
 $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # the executed place run again on the recorded predictions of results/ndf_<object>_<pose>.json (issue 19: a
-# change to the pipeline measured on fixed poses, no model run)
+# change to the pipeline measured on fixed poses, no model run). No prerequisite: the recorded predictions are
+# replayed as they are, never remade because a model's inputs are newer (`make reproduce-ndf` remakes them)
 # (Table 8's Overall_mp: the default hold, the fingers alone; and the constraint hold beside it)
-results/executed/ndf_%_friction.json: results/ndf_%.json
+results/executed/ndf_%_friction.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay $< --hold friction -o $@
-results/executed/ndf_%_constraint.json: results/ndf_%.json
+	--replay results/ndf_$*.json --hold friction -o $@
+results/executed/ndf_%_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay $< --hold constraint -o $@
+	--replay results/ndf_$*.json --hold constraint -o $@
 # ... and with the grasp chosen among its twins (the flip; a bottle's spins about its fitted axis), the fingers alone
-results/executed/ndf_%_twins.json: results/ndf_%.json
+results/executed/ndf_%_twins.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay $< --hold friction --grasp-twins -o $@
+	--replay results/ndf_$*.json --hold friction --grasp-twins -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \
