@@ -283,17 +283,18 @@ def run_trial(index: int) -> dict:
     T_p = given[1] if given else (_predict(_state["place"], obj, anchor) if usable else None)
     if T_g is not None and s.get("grasp_twins"):
         from taxpose_ndf.execute import (AXIS_RESIDUAL, REVOLUTION, SPINS, axis_of_revolution, choose_grasp_twin,
-                                         twin_checker)
+                                         chooser_arm, twin_checker)
 
         axis, spins = None, s.get("grasp_spins", SPINS)
         if s["object"] in REVOLUTION and spins > 1 and usable:  # the axis from what the cameras saw, not the simulator
             axis = axis_of_revolution(clouds["object"], REVOLUTION[s["object"]])
             if axis["residual"] > AXIS_RESIDUAL:
                 rec["grasp_axis_refused"], axis = axis["residual"], None
-        H, rec["grasp_twin"] = choose_grasp_twin(scene.robot, T_g @ H0, T_p, scene.anchor,
+        H, rec["grasp_twin"] = choose_grasp_twin(chooser_arm(scene.robot.joints()), T_g @ H0, T_p, scene.anchor,
                                                  checker=twin_checker() if s.get("arm") == "planned" else None,
                                                  axis=axis, spins=spins)
-        T_g = H @ np.linalg.inv(H0)
+        if rec["grasp_twin"]["chosen"]:  # the prediction kept exactly: a grasp's physics tells 1e-16 apart
+            T_g = H @ np.linalg.inv(H0)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}
     else:

@@ -305,11 +305,12 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     successes into a drop and a fall, the hand holding the bottle another way through the carry. With an
     ``ArmChecker`` (``checker``: the table and the arm's own links, :func:`twin_checker`) a pose counts as
     reached only by a configuration that keeps the arm off them (the first free one of
-    ``Robot.configurations``, searched from the previous pose's, where the arm would come from). Kinematic: the
-    arm is put back. Returns (the chosen hand pose, a record for results.json)."""
+    ``Robot.configurations``, searched from the previous pose's, where the arm would come from). ``robot`` is a
+    kinematic Panda (``PandaKinematics``) standing where the scene's does: the evaluation passes
+    :func:`chooser_arm`'s, so that the simulation is not touched (the scene's own arm, moved and put back,
+    would keep the chooser's motor targets). The arm is put back. Returns (the chosen hand pose, a record for results.json)."""
     from taxpose_ndf.robot import LOWER, UPPER
 
-    saved = robot.save_state()
     q_now = robot.joints()
     lo, hi = np.array(LOWER), np.array(UPPER)
     record = {"twins": [], "arm_checked": checker is not None}
@@ -339,11 +340,18 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
         if all(reached.values()) and key[1] >= safe_margin:
             best = i
             break
-    robot.restore_state(saved)
-    robot.hold_still()
+    robot.set_joints(q_now, fingers=None)
     record["chosen"] = best
     record["chosen_spin_deg"], record["chosen_flipped"] = twins[best][0], twins[best][1]
     return twins[best][2], record
+
+
+def chooser_arm(q: np.ndarray):
+    """The grasp chooser's kinematic Panda: this process's private planning client's (:func:`arm_geometry`,
+    standing where the scene's robot does), at joints ``q`` (7,)."""
+    kin = arm_geometry().kin
+    kin.set_joints(q, fingers=None)
+    return kin
 
 
 def twin_checker():
