@@ -169,3 +169,53 @@ def test_a_spin_is_chosen_when_the_prediction_is_out_of_reach(robot):
     assert not any(rec["twins"][0]["reached"].values())
     assert rec["chosen_spin_deg"] != 0.0 and all(rec["twins"][rec["chosen"]]["reached"].values())
     assert np.allclose(chosen, grasp_twins(H, axis)[rec["chosen"]][2])
+
+
+def _one_bottle_trial(monkeypatch, tmp_path_factory, **extra) -> tuple[dict, dict]:
+    """Trial 0 of the arbitrary bottle through the evaluation hook, the oracle's poses as the prediction, no
+    executed place: (the trial's record, {the oracle's grasp motion, the object's and the hand's start poses})."""
+    import taxpose_ndf.evaluate as E
+
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+    settings = {"object": "bottle", "pose": "arbitrary", "trials": 1, "seed": 0, "grasp_model": None,
+                "place_model": None, "workers": 1, "render": None, "objects": None, "width": 320, "height": 240,
+                "device": "cpu", "precision": "fp32", "oracle": True, "executed": False, "grasp_twins": True,
+                **extra}
+    seen = {}
+    oracle = E.oracle_poses
+
+    def recorded(rec, T_obj, H0):
+        poses = oracle(rec, T_obj, H0)
+        seen.update(T_grasp=poses[0], T_obj=T_obj, H0=H0)
+        return poses
+
+    monkeypatch.setattr(E, "oracle_poses", recorded)
+    E._init(settings)
+    try:
+        rec = E.run_trial(0)
+    finally:
+        E._state.pop("scene").close()
+    return rec, seen
+
+
+def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen_twin(tmp_path_factory, monkeypatch):
+    rec, seen = _one_bottle_trial(monkeypatch, tmp_path_factory)
+    twin = rec["grasp_twin"]
+    assert "grasp_axis_refused" not in rec and twin["axis"]["residual"] < AXIS_RESIDUAL
+    up = seen["T_obj"][:3, 2]  # the bottle's own up axis, which the fit never sees
+    assert abs(float(np.dot(twin["axis"]["direction"], up))) > np.cos(np.radians(2.0))
+    axis = {k: np.array(v) for k, v in twin["axis"].items() if k != "residual"}
+    H_pred = seen["T_grasp"] @ seen["H0"]
+    chosen = grasp_twins(H_pred, axis)[twin["chosen"]]
+    assert (chosen[0], chosen[1]) == (twin["chosen_spin_deg"], twin["chosen_flipped"])
+    np.testing.assert_allclose(np.array(rec["T_grasp"]) @ seen["H0"], chosen[2], atol=1e-9)  # what was grasped
+
+
+def test_a_kept_prediction_is_grasped_to_the_bit(tmp_path_factory, monkeypatch):
+    # the chooser keeps the prediction; the evaluation must grasp the prediction's own motion, not one recomputed
+    # from the hand pose (H·H0⁻¹ is ~1e-16 off, and the grasp's physics tells that apart)
+    import taxpose_ndf.execute as X
+
+    monkeypatch.setattr(X, "choose_grasp_twin", lambda arm, H, *a, **k: (H @ HAND_FLIP @ HAND_FLIP, {"chosen": 0}))
+    rec, seen = _one_bottle_trial(monkeypatch, tmp_path_factory, grasp_spins=0)
+    assert np.array(rec["T_grasp"]).tobytes() == seen["T_grasp"].tobytes()
