@@ -5,7 +5,7 @@ coordinate, cleaned the clouds statistically and went on. :func:`segment_scene` 
 tabletop pipeline around it, in this order:
 
 1. **crop** to a box (``crop``), dropping far points (the floor, the walls, the robot's base);
-2. **support plane**: RANSAC (open3d's ``segment_plane``) finds the largest plane; its normal is turned toward
+2. **support plane**: RANSAC (:func:`ransac_plane`, seeded) finds the largest plane; its normal is turned toward
    ``up``; points within ``plane_distance`` of it, or below it, are dropped. A plane more than 30° from ``up`` is
    refused (it is a wall, or the crop kept too much);
 3. **statistical outlier removal** (open3d's ``remove_statistical_outlier``): flying pixels and speckle;
@@ -111,16 +111,42 @@ def _cloud(points):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
+def ransac_plane(points: np.ndarray, distance: float, iterations: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:
+    """RANSAC's largest plane through ``points`` (K, 3): ``iterations`` planes through 3 points drawn from
+    ``rng``, the one with the most points within ``distance`` kept (the first on a tie) and refitted to them by
+    least squares. Returns (unit n, d, inlier mask) with n · p + d = 0. Ours, not open3d's ``segment_plane``:
+    that one's multithreaded sampling gives other planes from the same seed (Open3D issue #7270), and the
+    segmentation must repeat exactly."""
+    P = np.asarray(points, dtype=np.float64)
+    idx = rng.integers(0, len(P), (iterations, 3))
+    a, b, c = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+    normals = np.cross(b - a, c - a)
+    norms = np.linalg.norm(normals, axis=1)
+    valid = norms > 1e-12  # three points on a line (or repeated) make no plane
+    normals[valid] /= norms[valid, None]
+    offsets = -np.einsum("ij,ij->i", normals, a)
+    best, best_count = 0, -1
+    for start in range(0, iterations, 25):
+        part = slice(start, start + 25)
+        counts = (np.abs(P @ normals[part].T + offsets[part]) <= distance).sum(0)
+        counts[~valid[part]] = -1
+        j = int(np.argmax(counts))
+        if counts[j] > best_count:
+            best, best_count = start + j, int(counts[j])
+    inliers = np.abs(P @ normals[best] + offsets[best]) <= distance
+    Q = P[inliers]
+    centre = Q.mean(0)
+    n = np.linalg.svd(Q - centre, full_matrices=False)[2][2]
+    return n, float(-n @ centre), inliers
+
+
 def _fit_plane(points: np.ndarray, s: SegmentSettings, where) -> tuple[np.ndarray, float]:
     """The largest plane (n, d) with n · p + d = 0, n a unit normal turned toward ``s.up``."""
-    o3d = _o3d()
     rng = np.random.default_rng(s.seed)
     sample = points if len(points) <= RANSAC_SAMPLE else points[rng.choice(len(points), RANSAC_SAMPLE, replace=False)]
-    o3d.utility.random.seed(s.seed)
-    model, inliers = _cloud(sample).segment_plane(s.plane_distance, 3, s.plane_iterations)
-    n, d = np.asarray(model[:3], dtype=np.float64), float(model[3])
-    norm = np.linalg.norm(n)
-    n, d = n / norm, d / norm
+    n, d, inliers = ransac_plane(sample, s.plane_distance, s.plane_iterations, rng)
+    inliers = np.flatnonzero(inliers)
     up = np.asarray(s.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     if n @ up < 0:

@@ -231,3 +231,26 @@ def test_depth_buffer_round_trip_and_settings_checks():
         with pytest.raises(ValueError):
             DepthNoise(**bad)
     assert not DepthNoise().active and DepthNoise(dropout=0.01).active
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_ransac_recovers_a_random_plane_among_outliers_and_repeats_exactly(seed):
+    from taxpose_cli.segmentation import ransac_plane
+
+    rng = np.random.default_rng(seed)
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    d = rng.uniform(-1, 1)
+    on = -d * n + rng.uniform(-0.5, 0.5, (3000, 1)) * u + rng.uniform(-0.5, 0.5, (3000, 1)) * v
+    on += rng.normal(0, 0.001, (3000, 1)) * n  # 1 mm of noise across the plane
+    off = rng.uniform(-1, 1, (2000, 3))  # 40 % outliers
+    P = np.r_[on, off]
+    n_fit, d_fit, inliers = ransac_plane(P, 0.005, 200, np.random.default_rng(0))
+    sign = np.sign(n_fit @ n)
+    assert abs(n_fit @ n) > np.cos(np.radians(0.5)) and abs(sign * d_fit - d) < 0.002
+    assert inliers[:3000].mean() > 0.99 and inliers[3000:].mean() < 0.02
+    again = ransac_plane(P, 0.005, 200, np.random.default_rng(0))
+    assert np.array_equal(again[0], n_fit) and again[1] == d_fit and np.array_equal(again[2], inliers)
