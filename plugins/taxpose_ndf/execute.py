@@ -217,7 +217,7 @@ def axis_of_revolution(cloud: np.ndarray, spread: str, rounds: int = 3) -> dict:
     centres as the new axis. The direction's sign is arbitrary."""
     P = np.asarray(cloud, dtype=float)
     centre = P.mean(0)
-    w, V = np.linalg.eigh(np.cov((P - centre).T))
+    V = np.linalg.eigh(np.cov((P - centre).T))[1]  # eigenvectors, by increasing spread
     axis = V[:, 0] if spread == "least" else V[:, 2]
     residual = np.inf
     for _ in range(rounds):
@@ -308,7 +308,8 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     ``Robot.configurations``, searched from the previous pose's, where the arm would come from). ``robot`` is a
     kinematic Panda (``PandaKinematics``) standing where the scene's does: the evaluation passes
     :func:`chooser_arm`'s, so that the simulation is not touched (the scene's own arm, moved and put back,
-    would keep the chooser's motor targets). The arm is put back. Returns (the chosen hand pose, a record for results.json)."""
+    would keep the chooser's motor targets). The arm is put back. Returns (the chosen hand pose, a record for
+    results.json)."""
     from taxpose_ndf.robot import LOWER, UPPER
 
     q_now = robot.joints()
