@@ -200,8 +200,8 @@ SAFE_MARGIN = 0.2  # rad: a twin reaching every pose with this much joint-limit 
 SPINS = 8  # a body of revolution's grasp spun about its axis in SPINS equal steps (every 45°), each also flipped
 REVOLUTION = {"bottle": "most"}  # bodies of revolution whose grasps are spun: the axis starts as the cloud's axis of
 # most spread (a bottle: taller than wide), refined by circles fitted to slices. Bowls are bodies of revolution
-# too, but their axis from the cameras' cloud was 1-12° off (8 arbitrary test trials; the bottle's: <= 0.3°
-# and 2 mm), and a spun rim grasp 5 mm off the rim misses: a bowl's grasp gets the flip only
+# too, but their axis from the cameras' cloud was 0.8-11.7° off (8 arbitrary test trials; the bottle's: <= 0.3°
+# and 2 mm; results/executed/grasp_axis_fit.txt), and a spun rim grasp 5 mm off the rim misses: a bowl's grasp gets the flip only
 AXIS_SLICES = 12  # slices along the axis, each fitted with a circle
 AXIS_RESIDUAL = 0.004  # m: a cloud whose points lie farther than this (RMS) from their slices' circles is not
 # a body of revolution, and its grasp is not spun
