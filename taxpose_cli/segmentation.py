@@ -146,14 +146,13 @@ def _fit_plane(points: np.ndarray, s: SegmentSettings, where) -> tuple[np.ndarra
     rng = np.random.default_rng(s.seed)
     sample = points if len(points) <= RANSAC_SAMPLE else points[rng.choice(len(points), RANSAC_SAMPLE, replace=False)]
     n, d, inliers = ransac_plane(sample, s.plane_distance, s.plane_iterations, rng)
-    inliers = np.flatnonzero(inliers)
     up = np.asarray(s.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     if n @ up < 0:
         n, d = -n, -d
     tilt = float(np.degrees(np.arccos(np.clip(n @ up, -1.0, 1.0))))
     if tilt > MAX_PLANE_TILT_DEG:
-        raise TaxposeError(where, f"the largest plane ({len(inliers)} of {len(sample)} points) is {tilt:.0f}° "
+        raise TaxposeError(where, f"the largest plane ({int(inliers.sum())} of {len(sample)} points) is {tilt:.0f}° "
                                   f"from the up direction {tuple(s.up)}: crop the scene (--crop) or give --up")
     return n, d
 
