@@ -318,10 +318,15 @@ def run_trial(index: int) -> dict:
         else:  # back to the moment after the grasp's lift, then carry the object there
             scene.p.restoreState(saved, physicsClientId=scene.cid)
             resume_after_grasp(scene)
+            axis = None
+            if s.get("place_turns") and scene.anchor == "rack":  # the peg's axis from the rack's cloud
+                from taxpose_ndf.execute import contact_cylinder
+
+                axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM),
                                     ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold),
-                                                    arm=s.get("arm", "follow"))).to_dict()
+                                                    arm=s.get("arm", ExecuteSettings.arm)), axis).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
         mp["seconds"] = time.perf_counter() - t1
@@ -428,9 +433,15 @@ def summarize(records: list[dict], settings: dict) -> dict:
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
             executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
-                      "arm": settings.get("arm", "follow"),
+                      "arm": settings.get("arm", ExecuteSettings.arm),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
+        if settings.get("place_turns"):  # how often a turn about the peg was carried instead of the prediction
+            turned = [r["executed"].get("place_turn") or {} for r in tried]
+            out["executed"]["place_turns"] = {
+                "turned": sum(t.get("chosen_deg") not in (None, 0.0) for t in turned),
+                "axis_refused": sum("refused" in t.get("axis", {}) for t in turned),
+                "tries_mean": float(np.mean([len(t.get("tried", [])) for t in turned])) if turned else 0.0}
         out["definitions"].update(
             place_mp="executed place, over the trials with a grasp: the object carried along a planned path (OMPL "
                      "RRTConnect + FCL on meshes from the dense clouds, to a pre-place pose, then a straight "

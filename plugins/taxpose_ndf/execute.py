@@ -125,8 +125,24 @@ def _translation(v) -> np.ndarray:
     return T
 
 
+def place_checker(held_points: np.ndarray, anchor_points: np.ndarray, settings: ExecuteSettings | None = None):
+    """The place's CollisionChecker: meshes reconstructed from the held object's dense cloud (K, 3), where it is
+    held, and the anchor's (M, 3); the table top as the support plane."""
+    from taxpose_cli.planning.collision import CollisionChecker, table_height
+    from taxpose_cli.planning.meshing import reconstruct
+
+    s = settings or ExecuteSettings()
+    held_points = np.asarray(held_points, dtype=np.float64)
+    anchor_points = np.asarray(anchor_points, dtype=np.float64)
+    rec_held = reconstruct(held_points, s.voxel, where="object cloud")
+    rec_anchor = reconstruct(anchor_points, s.voxel, where="anchor cloud")
+    table_z = table_height([held_points, anchor_points], [rec_held, rec_anchor], TABLE_TOP)
+    return CollisionChecker(rec_anchor, rec_held, table_z)
+
+
 def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: np.ndarray, anchor: str,
-               seed: int, settings: ExecuteSettings | None = None, search: bool = True) -> PlacePlan:
+               seed: int, settings: ExecuteSettings | None = None, search: bool = True,
+               checker=None) -> PlacePlan:
     """Plan the held object (its dense cloud (K, 3) where it is held, world) to ``goal_T_held`` (4, 4: the
     motion that takes it to the goal), past the anchor's cloud (M, 3) and above the table.
 
@@ -135,18 +151,14 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
     step size joins it to the goal, each of its poses (goal included) checked with the tolerance. Without
     ``search`` the object's own path to the pre-place pose is left to the arm's joint-space planner: the
     poses are the start, the pre-place pose and the approach (the start checked as the planner would).
+    A ``checker`` (:func:`place_checker` of the same clouds) saves reconstructing the meshes again.
     """
-    from taxpose_cli.planning.collision import CollisionChecker, table_height
-    from taxpose_cli.planning.meshing import reconstruct
     from taxpose_cli.planning.planner import PlanSettings, plan_path
 
     s = settings or ExecuteSettings()
     held_points = np.asarray(held_points, dtype=np.float64)
     anchor_points = np.asarray(anchor_points, dtype=np.float64)
-    rec_held = reconstruct(held_points, s.voxel, where="object cloud")
-    rec_anchor = reconstruct(anchor_points, s.voxel, where="anchor cloud")
-    table_z = table_height([held_points, anchor_points], [rec_held, rec_anchor], TABLE_TOP)
-    checker = CollisionChecker(rec_anchor, rec_held, table_z)
+    checker = checker if checker is not None else place_checker(held_points, anchor_points, s)
     plan = PlanSettings(planner=s.planner, seed=seed, max_checks=s.max_checks, simplify_checks=s.simplify_checks)
 
     def depth(T: np.ndarray) -> float:
@@ -367,6 +379,136 @@ def twin_checker():
     return _GEOMETRY["twin"]
 
 
+# -- place choice with the arm in mind: turns about the peg ---------------------------------------------------
+PLACE_TURNS_DEG = (15, 30, 45, 60, 75, 90)  # a mug's place turned about the peg's axis by each, both ways,
+# the smaller first: its handle stays on the peg, and released, it swings to the same rest. The model's hanging
+# poses for the test mugs turn the mouth down by a median 51° (the README), which puts the hand under the mug
+PLACE_RETRY = ("goal_in_collision", "no_path", "unreachable", "arm_collision")  # the goal's own failures: another
+# turn may avoid them. Not start_in_collision (the held object, the same for every turn) or arm_no_path (the
+# joint planner's whole budget spent, as costly as a carry)
+CONTACT_NEAR = 0.015  # m: anchor points this near the placed object are where it rests on the anchor
+CYLINDER_BAND = 0.004  # m: a point within this of the fitted cylinder's surface is on it
+CYLINDER_HALF = 0.10  # m: the cylinder is fitted this far along its axis either side of the contact
+CYLINDER_SEEDS = 8  # starting patches (farthest-point spread over the contact region)
+CYLINDER_RESIDUAL = 0.002  # m: a fit whose points lie farther (RMS) from its slices' circles is refused
+CYLINDER_SHARE = 0.2  # of the contact region's points that must lie on the cylinder, else refused (the rest: where
+# the object touches other parts, e.g. a mug body on the post)
+COVER_NEAR = 0.02  # m: the placed object's points this near the cylinder's surface are those around it ...
+COVER_BINS = 12  # ... counted in this many equal sectors about its axis
+COVER_MIN = 0.4  # the share of sectors they must fill: the object hangs around the cylinder (a handle on a
+# peg), so a turn about it keeps it there. Not all: the object's cloud is what the cameras saw of it at its
+# start, and they see part of a handle (on 42 upright and arbitrary test trials the peg's fits filled 0.42-1.0)
+
+
+def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
+    """The axis of the cylinder of the anchor (its cloud (M, 3), world) that the object placed as
+    ``placed_points`` (N, 3) hangs around: a mug's handle on the rack's peg. Fitted to what the cameras saw,
+    never read from the simulator.
+
+    The contact region is the anchor's points within CONTACT_NEAR of the placed object. From each of
+    CYLINDER_SEEDS patches of it (3 cm around a farthest-point spread of seeds), the axis of revolution
+    (:func:`axis_of_revolution`) is fitted, then grown three times to the anchor's points within CYLINDER_BAND
+    of its surface and CYLINDER_HALF along it either side of the seed. Each fit is scored by how far the placed
+    object surrounds it (``cover``: the share of COVER_BINS sectors about the axis that the object's points
+    within COVER_NEAR of its surface fill) and by the share of the contact region on it (``share``). Of the fits
+    that qualify (residual, share and cover within CYLINDER_RESIDUAL, CYLINDER_SHARE and COVER_MIN), the
+    thinnest is kept. Returns ``point``, ``direction``, ``radius`` (m), ``residual``, ``share`` and ``cover``;
+    with none qualifying, the most surrounded fit with ``refused`` naming why (then no turn is tried)."""
+    from scipy.spatial import cKDTree
+
+    A, X = np.asarray(anchor_points, dtype=float), np.asarray(placed_points, dtype=float)
+    dist, _ = cKDTree(X).query(A)
+    contact = A[dist < CONTACT_NEAR]
+    if len(contact) < 30:
+        return {"refused": f"{len(contact)} anchor points within {CONTACT_NEAR * 100:.1f} cm of the placed object"}
+    seeds = [0]
+    far = np.linalg.norm(contact - contact[0], axis=1)
+    for _ in range(min(CYLINDER_SEEDS, len(contact)) - 1):
+        seeds.append(int(far.argmax()))
+        far = np.minimum(far, np.linalg.norm(contact - contact[seeds[-1]], axis=1))
+    best = None
+    for i in seeds:
+        sel = A[np.linalg.norm(A - contact[i], axis=1) < 0.03]
+        radius = None
+        for _ in range(3):
+            if len(sel) < 30:
+                break
+            ax = axis_of_revolution(sel, "most")
+            rel = A - ax["point"]
+            h = rel @ ax["direction"]
+            perp = np.linalg.norm(rel - np.outer(h, ax["direction"]), axis=1)
+            along = np.abs(h - (contact[i] - ax["point"]) @ ax["direction"]) < CYLINDER_HALF
+            if radius is None:
+                radius = float(np.median(perp[along & (perp < 0.03)])) if (along & (perp < 0.03)).any() else 0.0
+            on = along & (np.abs(perp - radius) < CYLINDER_BAND)
+            if not on.any():
+                break
+            radius, sel = float(np.median(perp[on])), A[on]
+        else:
+            rel = contact - ax["point"]
+            h = rel @ ax["direction"]
+            perp = np.linalg.norm(rel - np.outer(h, ax["direction"]), axis=1)
+            share = float((np.abs(perp - radius) < CYLINDER_BAND).mean())
+            k = ax["direction"]
+            u = np.cross(k, [1.0, 0.0, 0.0] if abs(k[0]) < 0.9 else [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            rel = X - ax["point"]
+            hx = rel @ k
+            radial = rel - np.outer(hx, k)
+            around = (np.abs(np.linalg.norm(radial, axis=1) - radius) < COVER_NEAR) & (
+                np.abs(hx - (contact[i] - ax["point"]) @ k) < CYLINDER_HALF)
+            angle = np.arctan2(radial[around] @ np.cross(k, u), radial[around] @ u)
+            cover = len(np.unique(np.floor((angle + np.pi) / (2 * np.pi) * COVER_BINS))) / COVER_BINS
+            fit = {"point": ax["point"], "direction": k, "radius": radius, "residual": ax["residual"],
+                   "share": share, "cover": cover}
+            ok = ax["residual"] <= CYLINDER_RESIDUAL and share >= CYLINDER_SHARE and cover >= COVER_MIN
+            # the thinnest that qualifies: a handle hangs on the peg, not the post it leaves; a fit that mixes
+            # the two (on 9 of 30 arbitrary mug trials' seeds) is fatter, 16-21 mm against the peg's 9 mm
+            key = (ok, -radius) if ok else (ok, cover, share)
+            if best is None or key > best_key:
+                best, best_key = fit, key
+    if best is None:
+        return {"refused": "no cylinder fitted to the contact region"}
+    if not best_key[0]:
+        best["refused"] = (f"no cylinder qualifies; the best fits {best['residual'] * 1000:.1f} mm RMS, holds "
+                           f"{best['share']:.0%} of the contact region and is {best['cover']:.0%} surrounded")
+    return best
+
+
+def place_turns(T_goal: np.ndarray, axis: dict | None,
+                turns_deg: tuple = PLACE_TURNS_DEG) -> list[tuple[float, np.ndarray]]:
+    """The object poses equally right as the place ``T_goal`` (4, 4, world): (turn in degrees, pose). The
+    prediction first; given the axis of the cylinder it rests on (:func:`contact_cylinder`, not refused), the
+    prediction turned about it by each of ``turns_deg``, positive first."""
+    out = [(0.0, T_goal)]
+    if axis is not None and "refused" not in axis:
+        for deg in turns_deg:
+            out += [(float(sgn * deg), spin_about(axis, math.radians(sgn * deg)) @ T_goal) for sgn in (1, -1)]
+    return out
+
+
+def choose_place_turn(T_goal: np.ndarray, axis: dict | None, attempt) -> tuple[np.ndarray, object, dict]:
+    """The place to carry to: the prediction ``T_goal`` (4, 4) or, where its attempt fails with one of
+    PLACE_RETRY, the first of its turns about ``axis`` (:func:`place_turns`) whose attempt succeeds.
+    ``attempt(goal)`` plans the carry to an object pose and returns (outcome kind, what it planned). Tries stop
+    at the first success or at a failure that no turn can mend. Returns (the goal, what its attempt planned,
+    the record: the axis, each try's turn and kind, the chosen turn or None); with no turn succeeding, the
+    prediction's own attempt."""
+    tried, first = [], None
+    for turn, goal in place_turns(T_goal, axis):
+        kind, planned = attempt(goal)
+        tried.append({"turn_deg": turn, "kind": kind})
+        first = first or (T_goal, planned)
+        if kind not in PLACE_RETRY:
+            break
+    record = {"axis": {k: np.asarray(v).tolist() if k in ("point", "direction") else v
+                       for k, v in (axis or {}).items()},
+              "tried": tried, "chosen_deg": turn if kind == "success" else None}
+    if kind != "success":  # no turn did better: the prediction's own failure
+        return (*first, record)
+    return goal, planned, record
+
+
 # -- execution ----------------------------------------------------------------------------------------------
 @dataclass
 class ArmMotion:
@@ -582,6 +724,7 @@ class ExecutedPlace:
     arm_plan: dict  # the joint planner's record (arm="planned")
     steps: int  # simulation steps, carry to the end of the wait
     plan: dict  # PlacePlan.summary()
+    place_turn: dict | None = None  # with a place axis: the axis, each turn tried (degrees, outcome), the chosen one
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -589,11 +732,15 @@ class ExecutedPlace:
 
 def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: np.ndarray,
                        T_observed: np.ndarray, anchor_points: np.ndarray, seed: int,
-                       settings: ExecuteSettings | None = None) -> ExecutedPlace:
+                       settings: ExecuteSettings | None = None, place_axis: dict | None = None) -> ExecutedPlace:
     """Plan and execute the place of the object now in the hand to the object pose ``T_goal`` (4, 4).
 
     ``object_points`` (K, 3) is the object's dense cloud observed at its pose ``T_observed``, ``anchor_points``
     (M, 3) the anchor's; the object's pose now (held) comes from the simulation, the cloud is moved with it.
+    Given ``place_axis`` (:func:`contact_cylinder`), where the prediction's goal fails the plan or the arm
+    (PLACE_RETRY), its turns about that axis (:func:`place_turns`) are tried in order and the first that the
+    arm can carry to is executed; every try is recorded in ``place_turn``. The prediction's own plan is the
+    same with or without the axis.
     """
     from taxpose_ndf.checks import strict_place
     from taxpose_ndf.robot import CLOSE_FORCE, FINGER_OPEN, FINGERS, HAND, pose_error
@@ -602,20 +749,29 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
     p, robot, cid = scene.p, scene.robot, scene.cid
     t0 = time.perf_counter()
     T_held, H_held = scene.object_pose(), robot.hand_pose()
-    held_T_observed = T_held @ np.linalg.inv(T_observed)
-    plan = plan_place(apply_transform(held_T_observed, object_points), anchor_points, T_goal @ np.linalg.inv(T_held),
-                      scene.anchor, seed, s, search=s.arm == "follow")
+    held_points = apply_transform(T_held @ np.linalg.inv(T_observed), object_points)
+    checker = place_checker(held_points, anchor_points, s)
+
+    def attempt(goal):
+        plan = plan_place(held_points, anchor_points, goal @ np.linalg.inv(T_held), scene.anchor, seed, s,
+                          search=s.arm == "follow", checker=checker)
+        if plan.status != "success":
+            return plan.status, (plan, None)
+        motion = plan_arm(robot, plan, H_held, s, seed) if s.arm == "planned" else arm_motion(robot, plan, H_held, s)
+        return ("success" if motion.ok else motion.why or "unreachable"), (plan, motion)
+
+    T_goal, (plan, motion), record = choose_place_turn(T_goal, place_axis, attempt)
+    turns = {} if place_axis is None else {"place_turn": record}
 
     def result(kind, place=False, **kw):
         base = dict(strict=False, touched=False, held=True, slip=0.0, ik_error=None, goal_ik_error=None,
                     goal_error=None, steps=0, carry=None, carry_checks=0, arm_plan={})
         base.update(kw)
-        return ExecutedPlace(place, kind, hold=s.hold, plan=plan.summary(), **base)
+        return ExecutedPlace(place, kind, hold=s.hold, plan=plan.summary(), **turns, **base)
 
     if plan.status != "success":
         return result(plan.status)
     object_T_hand = np.linalg.inv(T_held) @ H_held
-    motion = plan_arm(robot, plan, H_held, s, seed) if s.arm == "planned" else arm_motion(robot, plan, H_held, s)
     motion.arm_plan["planning_seconds"] = time.perf_counter() - t0  # meshes, checks, IK, OMPL: reported only
     arm = dict(ik_error=float(motion.ik_error) if np.isfinite(motion.ik_error) else None,
                goal_ik_error=motion.goal_ik_error, carry=motion.mode,
