@@ -106,6 +106,22 @@ def test_the_default_hold_is_the_fingers_alone_and_they_carry_the_oracle_mug_to_
     assert 0 < mp["slip"] < 0.05 and mp["goal_error"] < 0.05  # not welded to the hand: it moves a little
 
 
+@pytest.mark.parametrize("release_table", ["off", "solid"])
+def test_after_the_release_the_table_counts_only_under_the_stricter_check(monkeypatch, release_table):
+    """As the original (ndf_robot's evaluate_ndf.py), the object's collisions with the table are off through the
+    wait after the release, and a hanging mug that reaches into the table still counts ("off", the default);
+    the earlier check ("solid") fails it. The table is made to be touched at the end, whatever the physics."""
+    from taxpose_ndf.scene import Scene
+
+    touching = Scene.touching
+    monkeypatch.setattr(Scene, "touching", lambda self, body, link=-1, margin=0.0: True if (
+        body == self.table and link == -1) else touching(self, body, link, margin))
+    records, r = _run({**_settings(), "hold": "constraint", "release_table": release_table}, [0])
+    mp = records[0]["executed"]
+    assert mp["on_table"] and mp["touched"] and r["executed"]["release_table"] == release_table
+    assert mp["kind"] == ("success" if release_table == "off" else "falls"), mp
+
+
 def test_oracle_bowl_demo_target_is_executed():
     """The bowl's own demo target (upright on the slab, the hand above the rim) is in reach as it is."""
     records, r = _run(_settings("bowl"), [0])

@@ -54,6 +54,11 @@ class Hold(str, Enum):
     friction = "friction"
 
 
+class ReleaseTable(str, Enum):
+    off = "off"
+    solid = "solid"
+
+
 class ArmPlanning(str, Enum):
     planned = "planned"
     follow = "follow"
@@ -157,6 +162,11 @@ def evaluate(
                                  "(as `taxpose predict --ensemble`)."),
     hold: Hold = typer.Option(Hold.friction, "--hold", help="How the hand holds the object while carrying it: "
                               "friction (the fingers alone) or constraint (a fixed joint, as NDF)."),
+    release_table: ReleaseTable = typer.Option(ReleaseTable.off, "--release-table", help="After the executed "
+                                               "place's release: off (as the original: the object's collisions with "
+                                               "the table and the robot off through the wait; success if it touches "
+                                               "the rack/slab and not the floor) or solid (the earlier, stricter "
+                                               "check: touching the table fails)."),
     arm: ArmPlanning = typer.Option(ArmPlanning.planned, "--arm", help="The executed place's arm motion: planned "
                                     "(OMPL in the Panda's joint space, every link and the object collision-checked) "
                                     "or follow (the hand follows the object's SE(3) path by IK, the arm unchecked)."),
@@ -234,6 +244,7 @@ def evaluate(
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
                 "device": device, "precision": precision, "executed": executed, "hold": hold, "arm": arm.value,
+                "release_table": release_table.value,
                 "protocol": protocol,
                 "model_info": info}
     if ensemble != 1:  # absent = 1: results.json of single predictions keep their settings as they were

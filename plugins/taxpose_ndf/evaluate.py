@@ -326,7 +326,9 @@ def run_trial(index: int) -> dict:
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM),
                                     ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold),
-                                                    arm=s.get("arm", ExecuteSettings.arm)), axis).to_dict()
+                                                    arm=s.get("arm", ExecuteSettings.arm),
+                                                    release_table=s.get("release_table", ExecuteSettings.release_table)),
+                                    axis).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
         mp["seconds"] = time.perf_counter() - t1
@@ -434,6 +436,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
             executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
                       "arm": settings.get("arm", ExecuteSettings.arm),
+                      "release_table": settings.get("release_table", ExecuteSettings.release_table),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
         if settings.get("place_turns"):  # how often a turn about the peg was carried instead of the prediction

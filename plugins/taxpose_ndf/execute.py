@@ -1,5 +1,6 @@
 """The executed place (Overall_mp): carry the grasped object along a planned path to the predicted pose,
-release it, wait 960 steps (4 s); success if it touches the rack/slab and not the table or the floor.
+release it, wait 960 steps (4 s); success if it touches the rack/slab and not the floor (the table's collisions
+with the object off through the wait, as ndf_robot's evaluate_ndf.py has them).
 
 Frames: world, z up, metres. Object poses are 4x4 world transforms of its upright frame; hand poses those of
 ``panda_hand`` (column vectors, p' = R p + t; on a row array P @ R.T + t). The planner's poses are *motions*
@@ -38,10 +39,12 @@ Execute (:func:`run_executed_place`): joint position control, step-based speeds,
 velocity control and force 50 throughout; with ``hold="friction"`` (the default) the fingers alone hold the
 object while it is carried; ``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for
 comparison. Then release (drop any constraint, open the fingers), move the hand 0.10 m back
-along its approach axis with the robot-object collisions off (as NDF does), turn them back on and simulate
-960 steps. Outcome kinds: success, the three planner statuses, the arm's three, dropped (not in the fingers at
-the end of the carry), falls (touched the anchor after the release, then left it or touched the table or
-floor), misses (never touched it).
+along its approach axis with the robot-object collisions off (as NDF does), turn the object-table collisions
+off too (as NDF does: ``release_table="off"``, the default) and simulate 960 steps; success if the object
+touches the anchor and not the floor. With ``release_table="solid"`` (the earlier check) the robot and the
+table stay solid and touching the table fails. Outcome kinds: success, the three planner statuses, the arm's
+three, dropped (not in the fingers at the end of the carry), falls (touched the anchor after the release, then
+left it or touched the floor, or with "solid" the table), misses (never touched it).
 """
 
 from __future__ import annotations
@@ -89,10 +92,15 @@ class ExecuteSettings:
     arm: str = "planned"  # planned (joint space, every link checked: plan_arm) or follow (the hand follows the
     # object's SE(3) path by IK, the arm unchecked: arm_motion, the earlier pipeline)
     joint_speed: float = 0.5  # rad/s of the fastest joint along a planned carry
+    release_table: str = "off"  # after the release: "off" (as ndf_robot's evaluate_ndf.py: the object's collisions
+    # with the robot and the table off through the wait, success if it touches the anchor and not the floor) or
+    # "solid" (this project's earlier check until 2026-12-16: both solid, and touching the table fails)
 
     def __post_init__(self):
         if self.hold not in ("friction", "constraint"):
             raise ValueError(f"hold must be friction or constraint, got {self.hold!r}")
+        if self.release_table not in ("off", "solid"):
+            raise ValueError(f"release_table must be off or solid, got {self.release_table!r}")
         if self.arm not in ("planned", "follow"):
             raise ValueError(f"arm must be planned or follow, got {self.arm!r}")
         if not (self.voxel > 0 and self.tolerance >= 0 and self.max_checks >= 1):
@@ -725,6 +733,7 @@ class ExecutedPlace:
     steps: int  # simulation steps, carry to the end of the wait
     plan: dict  # PlacePlan.summary()
     place_turn: dict | None = None  # with a place axis: the axis, each turn tried (degrees, outcome), the chosen one
+    on_table: bool | None = None  # within 1 mm of the table top at the end (release_table "off": into it)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -809,7 +818,10 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
     H = robot.hand_pose()
     H[:3, 3] -= s.retreat * H[:3, 2]
     robot.move_to(H, s.retreat_steps, scene)
-    _robot_object_collisions(scene, True)
+    if s.release_table == "off":  # as the original: the robot's and the table's collisions with the object off
+        p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 0, physicsClientId=cid)
+    else:  # the earlier, stricter check: the robot and the table solid through the wait, the table a failure
+        _robot_object_collisions(scene, True)
     steps += s.release_steps + s.retreat_steps
     touched = False
     for _ in range(s.wait_steps // 20):
@@ -817,8 +829,13 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
         touched = touched or bool(scene.touching_anchor(0.001))
     steps += s.wait_steps
     on_anchor = bool(scene.touching_anchor(0.001))
-    off_ground = not scene.touching(scene.table, -1, 0.001) and not scene.touching(scene.plane, -1, 0.001)
+    on_table = scene.touching(scene.table, -1, 0.001)  # with release_table "off": it hangs or rests into the table
+    off_ground = not scene.touching(scene.plane, -1, 0.001) and (s.release_table == "off" or not on_table)
+    if s.release_table == "off":
+        p.setCollisionFilterPair(scene.object, scene.table, -1, -1, 1, physicsClientId=cid)
+        _robot_object_collisions(scene, True)
     place = held and on_anchor and off_ground
     kind = "success" if place else ("dropped" if not held else ("falls" if touched else "misses"))
     return result(kind, place, strict=bool(place and strict_place(scene, category)), touched=touched or on_anchor,
-                  held=held, slip=float(slip), goal_error=float(goal_error), steps=int(steps), **arm)
+                  held=held, slip=float(slip), goal_error=float(goal_error), steps=int(steps), on_table=on_table,
+                  **arm)
