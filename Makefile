@@ -132,17 +132,19 @@ $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # the executed place run again on the recorded predictions of results/ndf_<object>_<pose>.json (issue 19: a
 # change to the pipeline measured on fixed poses, no model run). No prerequisite: the recorded predictions are
 # replayed as they are, never remade because a model's inputs are newer (`make reproduce-ndf` remakes them)
-# (Table 8's Overall_mp: the default hold, the fingers alone; and the constraint hold beside it)
+# (Table 8's Overall_mp: the default hold, the fingers alone, without and with the place's turns about the peg;
+# the constraint hold and the grasp twins were measured with the earlier release check, the table solid, and
+# --release-table solid remakes them as committed)
 results/executed/ndf_%_friction.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction -o $@
+	--replay results/ndf_$*.json --hold friction --no-place-turns -o $@
 results/executed/ndf_%_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold constraint -o $@
+	--replay results/ndf_$*.json --hold constraint --no-place-turns --release-table solid -o $@
 # ... and with the grasp chosen among its twins (the flip; a bottle's spins about its fitted axis), the fingers alone
 results/executed/ndf_%_twins.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --grasp-twins -o $@
+	--replay results/ndf_$*.json --hold friction --grasp-twins --no-place-turns --release-table solid -o $@
 # ... and with the mug's place turned about the peg where the arm cannot carry it to the prediction (the rack)
 results/executed/ndf_%_turns.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

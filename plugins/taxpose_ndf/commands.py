@@ -185,10 +185,11 @@ def evaluate(
     grasp_spins: Optional[int] = typer.Option(None, "--grasp-spins", min=0, help="With --grasp-twins, a bottle's "
                                               "grasp is spun about the bottle's axis (fitted to its cloud) in this "
                                               "many equal steps (default 8: every 45°; 0 or 1: the flip only)."),
-    place_turns: bool = typer.Option(False, "--place-turns/--no-place-turns", help="Where the arm cannot carry a "
+    place_turns: bool = typer.Option(True, "--place-turns/--no-place-turns", help="Where the arm cannot carry a "
                                      "mug to its predicted hanging pose, try the pose turned about the peg's axis "
                                      "(fitted to the rack's cloud), 15° to 90° both ways: the handle stays on the "
-                                     "peg. Executed place only; the teleported place is the prediction's."),
+                                     "peg. Executed place only; the teleported place is the prediction's, and a "
+                                     "trial whose prediction the arm can carry to is not changed."),
     save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
                                                "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
@@ -270,8 +271,7 @@ def evaluate(
         settings["grasp_twins"] = True
         if grasp_spins is not None:
             settings["grasp_spins"] = grasp_spins
-    if place_turns:
-        settings["place_turns"] = True
+    settings["place_turns"] = place_turns  # absent in results made before the option: no turns
     if unsegmented:
         settings["unsegmented"] = True
     if save_scenes:
