@@ -405,7 +405,8 @@ COVER_NEAR = 0.02  # m: the placed object's points this near the cylinder's surf
 COVER_BINS = 12  # ... counted in this many equal sectors about its axis
 COVER_MIN = 0.4  # the share of sectors they must fill: the object hangs around the cylinder (a handle on a
 # peg), so a turn about it keeps it there. Not all: the object's cloud is what the cameras saw of it at its
-# start, and they see part of a handle (on 42 upright and arbitrary test trials the peg's fits filled 0.42-1.0)
+# start, and they see part of a handle (on 80 upright and arbitrary test trials the peg's fits filled 0.42-1.0:
+# results/executed/peg_axis_fit.txt)
 
 
 def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
@@ -470,8 +471,9 @@ def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> di
             fit = {"point": ax["point"], "direction": k, "radius": radius, "residual": ax["residual"],
                    "share": share, "cover": cover}
             ok = ax["residual"] <= CYLINDER_RESIDUAL and share >= CYLINDER_SHARE and cover >= COVER_MIN
-            # the thinnest that qualifies: a handle hangs on the peg, not the post it leaves; a fit that mixes
-            # the two (on 9 of 30 arbitrary mug trials' seeds) is fatter, 16-21 mm against the peg's 9 mm
+            # the thinnest that qualifies: a handle hangs on the peg, not the post it leaves. A fit that mixes the
+            # two is fatter, 16-21 mm against the peg's 9 mm: choosing by share alone took one on 9 of the first
+            # 30 arbitrary mug trials
             key = (ok, -radius) if ok else (ok, cover, share)
             if best is None or key > best_key:
                 best, best_key = fit, key
