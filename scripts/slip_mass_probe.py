@@ -21,4 +21,5 @@ E._init(s)
 for i in trials:
     r = E.run_trial(i)
     e = r['executed']
-    print(i, 'mass', mass, e['kind'], 'slip', round(e.get('slip', -1), 3), 'turn', (e.get('place_turn') or {}).get('chosen_deg'), flush=True)
+    turn = (e.get('place_turn') or {}).get('chosen_deg')
+    print(i, 'mass', mass, e['kind'], 'slip', round(e.get('slip', -1), 3), 'turn', turn, flush=True)

@@ -207,7 +207,8 @@ def evaluate(
     is a second figure). Place: the object teleported to the
     predicted pose; success if it touches the rack/slab after 2 s. Executed place (with --executed, the
     default): the grasped object carried along a planned path (OMPL + FCL on meshes from the clouds) to the
-    predicted pose and released; success if after 4 s it touches the rack/slab and not the table or floor.
+    predicted pose (a mug's turned about the peg where the arm cannot carry it there) and released; success if
+    after 4 s it touches the rack/slab and not the floor (the table's collisions off, as the original).
     Examples:
       taxpose eval ndf --object mug --pose upright --trials 100 -o results.json
       taxpose eval ndf --object bowl --pose arbitrary --grasp-model g.pt --place-model p.pt --workers 2

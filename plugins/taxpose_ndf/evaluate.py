@@ -323,12 +323,10 @@ def run_trial(index: int) -> dict:
                 from taxpose_ndf.execute import contact_cylinder
 
                 axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
+            how = ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold), arm=s.get("arm", ExecuteSettings.arm),
+                                  release_table=s.get("release_table", ExecuteSettings.release_table))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
-                                    trial_seed(rec, PLAN_STREAM),
-                                    ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold),
-                                                    arm=s.get("arm", ExecuteSettings.arm),
-                                                    release_table=s.get("release_table", ExecuteSettings.release_table)),
-                                    axis).to_dict()
+                                    trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
         if saved is not None:
             scene.p.removeState(saved, physicsClientId=scene.cid)
         mp["seconds"] = time.perf_counter() - t1
@@ -448,16 +446,21 @@ def summarize(records: list[dict], settings: dict) -> dict:
         out["definitions"].update(
             place_mp="executed place, over the trials with a grasp: the object carried along a planned path (OMPL "
                      "RRTConnect + FCL on meshes from the dense clouds, to a pre-place pose, then a straight "
-                     "approach) to the predicted pose, released, 960 steps; success if it touches the rack/slab "
-                     "and not the table or floor",
+                     "approach) to the predicted pose (or, with place_turns, a turn of it about the peg), released, "
+                     "960 steps; success if it touches the rack/slab and not the floor (release_table off, as the "
+                     "original: the table's collisions with the object off through the wait; solid: and not the "
+                     "table)",
             overall_mp="grasp and executed place, over all trials (overall_mp_strict: and the strict place check)",
             outcomes_mp="one per trial: success, no_grasp, a planner status (start_in_collision, "
                         "goal_in_collision: the goal > 1 cm inside the reconstructions or no free pre-place pose, "
                         "no_path), unreachable (no continuous IK solution for the arm, or none at the goal), "
                         "dropped (not in the fingers at the end of the carry), falls (touched the anchor after "
-                        "the release, then left it or touched the table or floor), misses (never touched it)",
+                        "the release, then left it or touched the floor, or with release_table solid the table), "
+                        "misses (never touched it)",
             executed="attempted: trials with a grasp; hold: friction (the fingers alone) or constraint (a fixed "
-                     "hand-object joint while carried); seconds_mean, steps_mean: per attempted trial")
+                     "hand-object joint while carried); seconds_mean, steps_mean: per attempted trial; "
+                     "place_turns: trials carried to a turn of the prediction about the peg, axes refused, tries "
+                     "per trial")
     return out
 
 

@@ -718,7 +718,7 @@ def resume_after_grasp(scene) -> None:
 
 @dataclass
 class ExecutedPlace:
-    place: bool  # the protocol's figure: touches the anchor, not the table or floor, after the wait
+    place: bool  # the protocol's figure: touches the anchor, not the floor (release_table solid: nor the table)
     kind: str  # success or one of EXECUTED_KINDS
     strict: bool  # and the strict check (mug on the peg; bowl/bottle upright on the slab)
     touched: bool  # touched the anchor at some moment after the release
