@@ -227,6 +227,13 @@ AXIS_RESIDUAL = 0.004  # m: a cloud whose points lie farther than this (RMS) fro
 # a body of revolution, and its grasp is not spun
 
 
+def _across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (u, v) across the unit ``axis``, with (u, v, axis) right-handed."""
+    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    return u, np.cross(axis, u)
+
+
 def axis_of_revolution(cloud: np.ndarray, spread: str, rounds: int = 3) -> dict:
     """The axis of a body of revolution seen as ``cloud`` (N, 3), world: a line (``point``, unit
     ``direction``) and the RMS distance (m) of the points from the circles that the slices across it fit
@@ -241,9 +248,7 @@ def axis_of_revolution(cloud: np.ndarray, spread: str, rounds: int = 3) -> dict:
     axis = V[:, 0] if spread == "least" else V[:, 2]
     residual = np.inf
     for _ in range(rounds):
-        u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(axis, u)
+        u, v = _across(axis)
         h = (P - centre) @ axis
         xy = np.stack([(P - centre) @ u, (P - centre) @ v], 1)
         centres, weights, sq = [], [], []
@@ -459,14 +464,13 @@ def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> di
             perp = np.linalg.norm(rel - np.outer(h, ax["direction"]), axis=1)
             share = float((np.abs(perp - radius) < CYLINDER_BAND).mean())
             k = ax["direction"]
-            u = np.cross(k, [1.0, 0.0, 0.0] if abs(k[0]) < 0.9 else [0.0, 1.0, 0.0])
-            u /= np.linalg.norm(u)
+            u, v = _across(k)
             rel = X - ax["point"]
             hx = rel @ k
             radial = rel - np.outer(hx, k)
             around = (np.abs(np.linalg.norm(radial, axis=1) - radius) < COVER_NEAR) & (
                 np.abs(hx - (contact[i] - ax["point"]) @ k) < CYLINDER_HALF)
-            angle = np.arctan2(radial[around] @ np.cross(k, u), radial[around] @ u)
+            angle = np.arctan2(radial[around] @ v, radial[around] @ u)
             cover = len(np.unique(np.floor((angle + np.pi) / (2 * np.pi) * COVER_BINS))) / COVER_BINS
             fit = {"point": ax["point"], "direction": k, "radius": radius, "residual": ax["residual"],
                    "share": share, "cover": cover}
