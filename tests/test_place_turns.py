@@ -84,7 +84,8 @@ def test_turns_keep_the_object_on_the_peg_and_come_smaller_first():
     turns = place_turns(T, axis)
     assert turns[0][0] == 0.0 and turns[0][1] is T  # the prediction first, as it is
     degs = [deg for deg, _ in turns[1:]]
-    assert len(degs) == 2 * len(PLACE_TURNS_DEG) and sorted(set(np.abs(degs))) == sorted(PLACE_TURNS_DEG)
+    assert len(degs) == 2 * len(PLACE_TURNS_DEG) - (180 in PLACE_TURNS_DEG)  # 180 once: +180 is -180
+    assert sorted(set(np.abs(degs))) == sorted(PLACE_TURNS_DEG) and len(set(degs)) == len(degs)
     assert [abs(d) for d in degs] == sorted(abs(d) for d in degs)
     k, X = axis["direction"], rng.normal(0, 0.05, (50, 3)) + axis["point"]
 

@@ -393,9 +393,11 @@ def twin_checker():
 
 
 # -- place choice with the arm in mind: turns about the peg ---------------------------------------------------
-PLACE_TURNS_DEG = (15, 30, 45, 60, 75, 90)  # a mug's place turned about the peg's axis by each, both ways,
-# the smaller first: its handle stays on the peg, and released, it swings to the same rest. The model's hanging
-# poses for the test mugs turn the mouth down by a median 51° (the README), which puts the hand under the mug
+PLACE_TURNS_DEG = tuple(range(15, 181, 15))  # a mug's place turned about the peg's axis by each, both ways
+# (180 once), the smaller first: its handle stays on the peg, and released, it swings down to the same rest. The
+# model's hanging poses for the test mugs turn the mouth down by a median 51° (the README), which puts the hand under
+# the mug. Past 90° the mug is let go above its rest and swings further: it falls off more often (the README), but
+# those turns are tried only where every smaller one has failed.
 PLACE_RETRY = ("goal_in_collision", "no_path", "unreachable", "arm_collision")  # the goal's own failures: another
 # turn may avoid them. Not start_in_collision (the held object, the same for every turn) or arm_no_path (the
 # joint planner's whole budget spent, as costly as a carry)
@@ -493,11 +495,12 @@ def place_turns(T_goal: np.ndarray, axis: dict | None,
                 turns_deg: tuple = PLACE_TURNS_DEG) -> list[tuple[float, np.ndarray]]:
     """The object poses equally right as the place ``T_goal`` (4, 4, world): (turn in degrees, pose). The
     prediction first; given the axis of the cylinder it rests on (:func:`contact_cylinder`, not refused), the
-    prediction turned about it by each of ``turns_deg``, positive first."""
+    prediction turned about it by each of ``turns_deg``, positive first (180 once)."""
     out = [(0.0, T_goal)]
     if axis is not None and "refused" not in axis:
         for deg in turns_deg:
-            out += [(float(sgn * deg), spin_about(axis, math.radians(sgn * deg)) @ T_goal) for sgn in (1, -1)]
+            out += [(float(sgn * deg), spin_about(axis, math.radians(sgn * deg)) @ T_goal)
+                    for sgn in ((1,) if deg % 360 == 180 else (1, -1))]  # +180 and -180 are the same turn
     return out
 
 
