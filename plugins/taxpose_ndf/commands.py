@@ -188,8 +188,9 @@ def evaluate(
     place_turns: bool = typer.Option(True, "--place-turns/--no-place-turns", help="Where the arm cannot carry a "
                                      "mug to its predicted hanging pose, try the pose turned about the peg's axis "
                                      "(fitted to the rack's cloud), 15° to 180° both ways, smaller first: the "
-                                     "handle stays on the peg. Executed place only; the teleported place is the prediction's, and a "
-                                     "trial whose prediction the arm can carry to is not changed."),
+                                     "handle stays on the peg. Executed place only; the teleported place is the "
+                                     "prediction's, and a trial whose prediction the arm can carry to is not "
+                                     "changed."),
     save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
                                                "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "

@@ -493,7 +493,7 @@ def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> di
 
 def place_turns(T_goal: np.ndarray, axis: dict | None,
                 turns_deg: tuple = PLACE_TURNS_DEG) -> list[tuple[float, np.ndarray]]:
-    """The object poses equally right as the place ``T_goal`` (4, 4, world): (turn in degrees, pose). The
+    """The object poses that keep the place ``T_goal`` (4, 4, world) on its peg: (turn in degrees, pose). The
     prediction first; given the axis of the cylinder it rests on (:func:`contact_cylinder`, not refused), the
     prediction turned about it by each of ``turns_deg``, positive first (180 once)."""
     out = [(0.0, T_goal)]
