@@ -149,6 +149,10 @@ results/executed/ndf_%_twins.json:
 results/executed/ndf_%_turns.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns -o $@
+# ... and the same with the manufacturer's finger model (franka_description's flat rubber tips) for the whole trial
+results/executed/ndf_%_turns_franka.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

@@ -15,12 +15,11 @@ from taxpose_cli.geometry import apply_transform
 @pytest.fixture(scope="module")
 def robot():
     import pybullet as p
-    import pybullet_data
 
     from taxpose_ndf.robot import Robot
 
     cid = p.connect(p.DIRECT)
-    yield Robot(p, cid, pybullet_data.getDataPath() + "/franka_panda/panda.urdf")
+    yield Robot(p, cid)
     p.disconnect(cid)
 
 

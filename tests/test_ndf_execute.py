@@ -106,6 +106,31 @@ def test_the_default_hold_is_the_fingers_alone_and_they_carry_the_oracle_mug_to_
     assert 0 < mp["slip"] < 0.05 and mp["goal_error"] < 0.05  # not welded to the hand: it moves a little
 
 
+def test_the_franka_fingers_reach_the_scene_and_the_planner_and_carry_the_oracle_mug_to_the_peg():
+    """fingers="franka": the scene's Panda grasps with franka_description's boxes, the arm planner checks the same
+    model, the results say which, and the oracle's upright mug, held by the fingers alone, hangs on the peg."""
+    import pybullet as p
+
+    from taxpose_ndf.execute import arm_geometry
+    from taxpose_ndf.robot import FINGERS
+
+    settings = {**_settings(), "arm": "planned", "fingers": "franka"}
+    E._init(settings)
+    try:
+        robot = E._state["scene"].robot
+        assert robot.fingers == "franka"
+        assert [s[2] for s in p.getCollisionShapeData(robot.body, FINGERS[0], physicsClientId=robot.cid)] == \
+            [p.GEOM_BOX] * 4
+        records = [E.run_trial(0)]
+    finally:
+        E._state.pop("scene").close()
+    assert arm_geometry("franka").kin.fingers == "franka"
+    r = E.summarize(records, {**settings, "trials": 1})
+    mp = records[0]["executed"]
+    assert r["fingers"] == "franka" and records[0]["grasp"]
+    assert mp["kind"] == "success" and mp["held"] and mp["carry"] == "planned", mp
+
+
 @pytest.mark.parametrize("release_table", ["off", "solid"])
 def test_after_the_release_the_table_counts_only_under_the_stricter_check(monkeypatch, release_table):
     """As the original (ndf_robot's evaluate_ndf.py), the object's collisions with the table are off through the

@@ -64,6 +64,11 @@ class ArmPlanning(str, Enum):
     follow = "follow"
 
 
+class Fingers(str, Enum):
+    ndf = "ndf"
+    franka = "franka"
+
+
 class Protocol(str, Enum):
     ndf_original_v1 = "ndf-original-v1"
     taxpose_v0_easy = "taxpose-v0-easy"
@@ -170,6 +175,10 @@ def evaluate(
     arm: ArmPlanning = typer.Option(ArmPlanning.planned, "--arm", help="The executed place's arm motion: planned "
                                     "(OMPL in the Panda's joint space, every link and the object collision-checked) "
                                     "or follow (the hand follows the object's SE(3) path by IK, the arm unchecked)."),
+    fingers: Fingers = typer.Option(Fingers.ndf, "--fingers", help="The Panda fingers' collision model, for the "
+                                    "grasp and the carry: ndf (pybullet_data's finger.obj, the original "
+                                    "benchmark's: the pad rounds off at the tip) or franka (the manufacturer's "
+                                    "franka_description boxes: a flat rubber tip, square to its end)."),
     protocol: Protocol = typer.Option(Protocol.ndf_original_v1, "--protocol",
                                       help="ndf-original-v1 (the original NDF benchmark's starts, grasp check and "
                                            "slab) or taxpose-v0-easy (this project's earlier, easier benchmark)."),
@@ -247,6 +256,7 @@ def evaluate(
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
                 "device": device, "precision": precision, "executed": executed, "hold": hold, "arm": arm.value,
+                "fingers": fingers.value,
                 "release_table": release_table.value,
                 "protocol": protocol,
                 "model_info": info}

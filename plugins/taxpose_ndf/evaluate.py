@@ -17,6 +17,8 @@ the demos' own targets (``demos.grasp_target``, ``demos.place_target``) stand in
 physics, whose figures are the ceiling a model can reach.
 ``settings["protocol"]`` (default ``ndf-original-v1``, see :mod:`taxpose_ndf.checks` and :mod:`taxpose_ndf.scene`)
 picks the starts, the grasp check and the slab; ``taxpose-v0-easy`` is the earlier, easier benchmark.
+``settings["fingers"]`` (default ``ndf``, the original's) is the Panda fingers' collision model for the whole
+trial, grasp and carry (:mod:`taxpose_cli.planning.panda`); ``franka`` is the manufacturer's flat rubber tips.
 With ``settings["grasp_twins"]`` the predicted hand pose or one of its twins is grasped, whichever the arm
 reaches better (:func:`taxpose_ndf.execute.choose_grasp_twin`; recorded per trial): its turn by 180° about the
 approach axis and, for a bottle, both spun about the bottle's axis as fitted to the cameras' cloud of it
@@ -82,7 +84,8 @@ def _init(settings: dict) -> None:
         torch.set_num_threads(1)
     c = settings["object"]
     _state.clear()
-    scene = Scene(ANCHOR[c], settings["width"], settings["height"], settings.get("protocol", DEFAULT_PROTOCOL))
+    scene = Scene(ANCHOR[c], settings["width"], settings["height"], settings.get("protocol", DEFAULT_PROTOCOL),
+                  settings.get("fingers", "ndf"))
     _state.update(settings=settings, scene=scene,
                   library=ObjectLibrary(c, settings["objects"]))
     if settings.get("replay"):
@@ -290,8 +293,10 @@ def run_trial(index: int) -> dict:
             axis = axis_of_revolution(clouds["object"], REVOLUTION[s["object"]])
             if axis["residual"] > AXIS_RESIDUAL:
                 rec["grasp_axis_refused"], axis = axis["residual"], None
-        H, rec["grasp_twin"] = choose_grasp_twin(chooser_arm(scene.robot.joints()), T_g @ H0, T_p, scene.anchor,
-                                                 checker=twin_checker() if s.get("arm") == "planned" else None,
+        fingers = scene.robot.fingers
+        H, rec["grasp_twin"] = choose_grasp_twin(chooser_arm(scene.robot.joints(), fingers), T_g @ H0, T_p,
+                                                 scene.anchor, checker=twin_checker(fingers)
+                                                 if s.get("arm") == "planned" else None,
                                                  axis=axis, spins=spins)
         if rec["grasp_twin"]["chosen"]:  # the prediction kept exactly: a grasp's physics tells 1e-16 apart
             T_g = H @ np.linalg.inv(H0)
@@ -370,7 +375,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
                                          (("grasp", g), ("place", pl), ("overall", g & pl))} if k else
                                         {"grasp": None, "place": None, "overall": None})}
     out = {
-        "protocol": settings.get("protocol", DEFAULT_PROTOCOL),
+        "protocol": settings.get("protocol", DEFAULT_PROTOCOL), "fingers": settings.get("fingers", "ndf"),
         "task": f"ndf.{c}", "tasks": {"grasp": f"ndf.{c}_grasp", "place": f"ndf.{c}_place"}, "object": c,
         "pose": settings["pose"], "split": settings.get("split", "test"), "trials": n, "seed": settings["seed"],
         "grasp": mean(g), "place": mean(pl), "overall": mean(g & pl),
@@ -389,6 +394,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
         "definitions": {
             "protocol": "ndf-original-v1: the original NDF benchmark's starts, grasp check and slab; "
                         "taxpose-v0-easy: this project's earlier, easier one (see the plugin README)",
+            "fingers": "the Panda fingers' collision model, grasp and carry: ndf (pybullet_data's finger.obj, the "
+                       "original benchmark's) or franka (franka_description's boxes, a flat rubber tip)",
             "grasp": GRASP_DEFINITION[settings.get("protocol", DEFAULT_PROTOCOL)],
             "lift": "grasp, then after a 0.15 m lift the object rose more than 0.075 m and a pad is still within "
                     "2 mm (the hand's motion, not only gravity, must not shake it out)",

@@ -372,24 +372,24 @@ def choose_grasp_twin(robot, H_grasp: np.ndarray, T_place: np.ndarray | None, an
     return twins[best][2], record
 
 
-def chooser_arm(q: np.ndarray):
+def chooser_arm(q: np.ndarray, fingers: str = "ndf"):
     """The grasp chooser's kinematic Panda: this process's private planning client's (:func:`arm_geometry`,
     standing where the scene's robot does), at joints ``q`` (7,)."""
-    kin = arm_geometry().kin
+    kin = arm_geometry(fingers).kin
     kin.set_joints(q, fingers=None)
     return kin
 
 
-def twin_checker():
+def twin_checker(fingers: str = "ndf"):
     """The grasp chooser's ArmChecker: the scene's table top and the arm's own links. Not the anchor: the hand
     at the place is where the predicted grasp puts it, not where the object ends up held, and with the
     anchor's reconstruction checked too (on the first 30 arbitrary bottle trials) as many carries touched
     the slab (6) as without it."""
     from taxpose_cli.planning.joint_planner import ArmChecker
 
-    if "twin" not in _GEOMETRY:
-        _GEOMETRY["twin"] = ArmChecker(arm_geometry(), None, TABLE_TOP)
-    return _GEOMETRY["twin"]
+    if ("twin", fingers) not in _GEOMETRY:
+        _GEOMETRY["twin", fingers] = ArmChecker(arm_geometry(fingers), None, TABLE_TOP)
+    return _GEOMETRY["twin", fingers]
 
 
 # -- place choice with the arm in mind: turns about the peg ---------------------------------------------------
@@ -596,15 +596,15 @@ _GEOMETRY: dict = {}  # the planning client's Panda, one per process (its base w
 ROBOT_BASE = (0.0, 0.0, 1.0)  # taxpose_ndf.robot.Robot's
 
 
-def arm_geometry():
-    """The :class:`taxpose_cli.planning.panda.PandaGeometry` of a Panda standing where the scene's does, in a
-    private PyBullet client of this process (made once)."""
-    if "geo" not in _GEOMETRY:
+def arm_geometry(fingers: str = "ndf"):
+    """The :class:`taxpose_cli.planning.panda.PandaGeometry` of a Panda standing where the scene's does, with
+    the fingers' collision model ``fingers``, in a private PyBullet client of this process (made once)."""
+    if ("geo", fingers) not in _GEOMETRY:
         from taxpose_cli.planning.panda import PandaGeometry, panda_client
 
         base = _translation(ROBOT_BASE)
-        _GEOMETRY["geo"] = PandaGeometry(panda_client(base))
-    return _GEOMETRY["geo"]
+        _GEOMETRY["geo", fingers] = PandaGeometry(panda_client(base, fingers))
+    return _GEOMETRY["geo", fingers]
 
 
 def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, seed: int) -> ArmMotion:
@@ -621,7 +621,7 @@ def plan_arm(robot, plan: PlacePlan, H_held: np.ndarray, s: ExecuteSettings, see
     found none within its budget, or the arm starts in collision). Kinematic: the arm is put back."""
     from taxpose_cli.planning.joint_planner import ArmChecker, JointPlanSettings, densify, plan_joints
 
-    geo = arm_geometry()
+    geo = arm_geometry(robot.fingers)
     table_z = plan.checker.table_z
     carrying = ArmChecker(geo, plan.checker.anchor, table_z, plan.checker, H_held)
     saved = robot.save_state()

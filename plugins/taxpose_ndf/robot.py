@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from taxpose_cli.planning.panda import (ARM, FINGER_OPEN, FINGERS, GRASP_OFFSET, HAND, LOWER, REST, SEEDS,  # noqa: F401
-                                        UPPER, PandaKinematics, pose_error)
+                                        UPPER, PandaKinematics, pose_error, urdf_path)
 
 CLOSE_FORCE, CLOSE_STEPS = 50.0, 192  # velocity control, 0.8 s
 FINGER_GEAR_FORCE = 1000.0  # the fingers' coupling: more than both motors (2 x 50 N) can break
@@ -27,8 +27,11 @@ class Robot(PandaKinematics):
 
     GRIPPER_LINKS = (HAND, *FINGERS)
 
-    def __init__(self, p, cid: int, urdf: str):
-        super().__init__(p, cid, p.loadURDF(urdf, [0, 0, 1], useFixedBase=True, physicsClientId=cid))
+    def __init__(self, p, cid: int, fingers: str = "ndf"):
+        """The Panda loaded into client ``cid``, with the fingers' collision model ``fingers`` (``ndf``: the
+        original benchmark's; ``franka``: the manufacturer's flat rubber tips; see taxpose_cli.planning.panda)."""
+        urdf = urdf_path(fingers)
+        super().__init__(p, cid, p.loadURDF(urdf, [0, 0, 1], useFixedBase=True, physicsClientId=cid), fingers)
         for f in FINGERS:
             # stiffer pads than the URDF's soft contact (30000 N/m), which lets the fingers sink into the object
             p.changeDynamics(self.body, f, lateralFriction=1.0, contactStiffness=1e6, contactDamping=1e3,

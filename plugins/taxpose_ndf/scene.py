@@ -23,6 +23,7 @@ import numpy as np
 
 from taxpose_cli.geometry import matrix_of, pose, quat_of  # noqa: F401  (the scene's frames; re-exported)
 from taxpose_cli.native import import_native
+from taxpose_cli.planning.panda import FINGER_MODELS
 from taxpose_ndf.robot import Robot
 
 TABLE_TOP = 0.9625
@@ -64,7 +65,8 @@ SCENE_LABELS = {"other": 0, "object": 1, "anchor": 2}  # capture(full=True)'s tr
 class Scene:
     """One PyBullet client holding one NDF scene; :meth:`reset` rebuilds it from nothing."""
 
-    def __init__(self, anchor: str, width: int = 640, height: int = 480, protocol: str = DEFAULT_PROTOCOL):
+    def __init__(self, anchor: str, width: int = 640, height: int = 480, protocol: str = DEFAULT_PROTOCOL,
+                 fingers: str = "ndf"):
         p = import_native("pybullet", "the NDF simulation")
         import pybullet_data
 
@@ -72,8 +74,10 @@ class Scene:
             raise ValueError(f"anchor must be rack or slab, got {anchor!r}")
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+        if fingers not in FINGER_MODELS:
+            raise ValueError(f"fingers must be one of {', '.join(FINGER_MODELS)}, got {fingers!r}")
         self.p, self.anchor, self.width, self.height = p, anchor, width, height
-        self.protocol = protocol
+        self.protocol, self.fingers = protocol, fingers  # fingers: the Panda's finger collision model
         self.cid = p.connect(p.DIRECT)
         self.data = pybullet_data.getDataPath()
         self.views = [p.computeViewMatrixFromYawPitchRoll(CAM_TARGET, CAM_DISTANCE, yaw, CAM_PITCH, 0, 2)
@@ -103,7 +107,7 @@ class Scene:
         p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS, physicsClientId=c)
         self.plane = p.loadURDF(f"{self.data}/plane.urdf", physicsClientId=c)
         self.table = self._table()
-        self.robot = Robot(p, c, f"{self.data}/franka_panda/panda.urdf")
+        self.robot = Robot(p, c, self.fingers)
         self.object = None
 
     def _shapes(self, parts, visual: bool):

@@ -9,13 +9,21 @@ the private one of :func:`panda_client` that ``taxpose plan --robot panda`` uses
 position metres + 0.1 x rotation radians (:func:`pose_error`). Everything here is kinematic: it moves
 joints with ``resetJointState`` and never steps a simulation.
 
+The fingers' collision model is a choice (``fingers``, one of ``FINGER_MODELS``): ``ndf``, pybullet_data's
+``finger.obj`` (the original NDF benchmark's, the same file), one convex hull of the whole finger whose pad
+narrows and rounds off over its last 2 mm; or ``franka``, the manufacturer's collision model
+(franka_description's ``franka_hand.xacro``): four boxes, the last the flat rubber tip the hand grasps with,
+square to its end (``FRANKA_FINGER_BOXES``). :func:`urdf_path` gives the URDF of either.
+
 :class:`PandaGeometry` holds each link's collision shape as PyBullet's physics sees it: the convex hull
 of the URDF's collision mesh (PyBullet gives a URDF mesh without ``concave="yes"`` its convex hull), as
-an FCL mesh, posed by the body's forward kinematics.
+an FCL mesh, posed by the body's forward kinematics. A link of several collision elements (the ``franka``
+fingers' boxes) gets the hull of all of them: a little more than the physics' union, never less.
 """
 
 from __future__ import annotations
 
+import functools
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -34,6 +42,17 @@ REST = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 SEEDS = [[0.0, 0.2, 0.0, -2.6, 0.0, 2.9, q7] for q7 in (-2.2, -0.8, 0.8, 2.2)] + [
     [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, q7] for q7 in (-2.2, 2.2)]
 URDF = "franka_panda/panda.urdf"  # in pybullet_data
+FINGER_MODELS = ("ndf", "franka")
+# franka_description's collision model of the left finger (franka_ros, robots/common/franka_hand.xacro), in the
+# finger's frame (the same as pybullet_data's: the joint 0.0584 along the hand's z, the pad's face at y = 0, the
+# finger on its +y side); the right finger's is mirrored in y. (xyz, rpy, box size), metres and radians.
+FRANKA_FINGER_BOXES = (
+    ((0.0, 0.0185, 0.011), (0.0, 0.0, 0.0), (0.022, 0.015, 0.020)),  # the screw mount
+    ((0.0, 0.0068, 0.0022), (0.0, 0.0, 0.0), (0.022, 0.0088, 0.0038)),  # the carriage sledge
+    ((0.0, 0.0159, 0.02835), (np.pi / 6, 0.0, 0.0), (0.0175, 0.007, 0.0235)),  # the diagonal finger
+    ((0.0, 0.00758, 0.04525), (0.0, 0.0, 0.0), (0.0175, 0.0152, 0.0185)),  # the rubber tip, to z 0.0545
+)
+FINGER_LINKS = {"panda_leftfinger": 1.0, "panda_rightfinger": -1.0}  # the side of each finger's boxes in y
 BASE_LINK = -1  # panda_link0, fixed to the base: never checked (it stands where the user put the robot)
 
 
@@ -42,17 +61,57 @@ def pose_error(A: np.ndarray, B: np.ndarray) -> float:
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) + 0.1 * rotation_angle(A[:3, :3], B[:3, :3]))
 
 
-def urdf_path() -> str:
+def urdf_path(fingers: str = "ndf") -> str:
+    """The Panda's URDF with the fingers' collision model ``fingers`` (``FINGER_MODELS``): pybullet_data's own
+    file for ``ndf``; for ``franka``, a copy written once per process into a temporary folder (removed at exit),
+    its meshes pybullet_data's by absolute path and each finger's collision the boxes of ``FRANKA_FINGER_BOXES``."""
     import pybullet_data
 
-    return str(Path(pybullet_data.getDataPath()) / URDF)
+    if fingers not in FINGER_MODELS:
+        raise ValueError(f"fingers must be one of {', '.join(FINGER_MODELS)}, got {fingers!r}")
+    path = Path(pybullet_data.getDataPath()) / URDF
+    return str(path) if fingers == "ndf" else _franka_fingers_urdf(str(path))
+
+
+def _box_collision(xyz, rpy, size, side: float) -> ET.Element:
+    col = ET.Element("collision")
+    ET.SubElement(col, "origin", xyz=f"{xyz[0]:.6g} {side * xyz[1]:.6g} {xyz[2]:.6g}",
+                  rpy=f"{side * rpy[0]:.10g} {rpy[1]:.10g} {rpy[2]:.10g}")
+    ET.SubElement(ET.SubElement(col, "geometry"), "box", size=" ".join(f"{v:.6g}" for v in size))
+    return col
+
+
+@functools.lru_cache(maxsize=None)
+def _franka_fingers_urdf(source: str) -> str:
+    import atexit
+    import shutil
+    import tempfile
+
+    root = ET.parse(source).getroot()
+    folder = Path(source).parent
+    for mesh in root.iter("mesh"):  # the copy lives elsewhere: every mesh by absolute path
+        mesh.set("filename", str(folder / mesh.get("filename").replace("package://", "")))
+    for link in root.findall("link"):
+        side = FINGER_LINKS.get(link.get("name"))
+        if side is None:
+            continue
+        for col in link.findall("collision"):
+            link.remove(col)
+        for xyz, rpy, size in FRANKA_FINGER_BOXES:
+            link.append(_box_collision(xyz, rpy, size, side))
+    tmp = Path(tempfile.mkdtemp(prefix="taxpose-panda-"))
+    atexit.register(shutil.rmtree, tmp, True)
+    out = tmp / "panda_franka_fingers.urdf"
+    ET.ElementTree(root).write(out)
+    return str(out)
 
 
 class PandaKinematics:
-    """IK and forward kinematics of the Panda body ``body`` in PyBullet client ``cid``."""
+    """IK and forward kinematics of the Panda body ``body`` in PyBullet client ``cid``, loaded with the fingers'
+    collision model ``fingers``."""
 
-    def __init__(self, p, cid: int, body: int):
-        self.p, self.cid, self.body = p, cid, body
+    def __init__(self, p, cid: int, body: int, fingers: str = "ndf"):
+        self.p, self.cid, self.body, self.fingers = p, cid, body, fingers
 
     def joints(self) -> np.ndarray:
         return np.array([s[0] for s in self.p.getJointStates(self.body, ARM, physicsClientId=self.cid)])
@@ -172,14 +231,15 @@ class PandaKinematics:
         return qs, errors
 
 
-def panda_client(base: np.ndarray | None = None) -> PandaKinematics:
+def panda_client(base: np.ndarray | None = None, fingers: str = "ndf") -> PandaKinematics:
     """A Panda in a private PyBullet DIRECT client, its base at ``base`` (4, 4; default the identity), fixed,
-    the fingers open. Close it with ``p.disconnect(kin.cid)``."""
+    the fingers open, their collision model ``fingers``. Close it with ``p.disconnect(kin.cid)``."""
     p = import_native("pybullet", "the arm's kinematics")
     base = np.eye(4) if base is None else np.asarray(base, dtype=np.float64)
+    urdf = urdf_path(fingers)
     cid = p.connect(p.DIRECT)
-    body = p.loadURDF(urdf_path(), base[:3, 3].tolist(), quat_of(base[:3, :3]), useFixedBase=True, physicsClientId=cid)
-    kin = PandaKinematics(p, cid, body)
+    body = p.loadURDF(urdf, base[:3, 3].tolist(), quat_of(base[:3, :3]), useFixedBase=True, physicsClientId=cid)
+    kin = PandaKinematics(p, cid, body, fingers)
     kin.set_joints(REST)
     return kin
 
@@ -209,27 +269,35 @@ class PandaGeometry:
 
     def __init__(self, kin: PandaKinematics):
         import trimesh
+        from scipy.spatial.transform import Rotation
 
         fcl = import_native("fcl", "the arm's collision checks")
         from taxpose_cli.planning.collision import _bvh
 
-        urdf = Path(urdf_path())
+        urdf = Path(urdf_path(kin.fingers))
         meshes = {}
         for link in ET.parse(urdf).getroot().findall("link"):
-            col = link.find("collision")
-            mesh = None if col is None else col.find("geometry/mesh")
-            if mesh is None:
-                continue
-            origin = col.find("origin")
-            T = np.eye(4)
-            if origin is not None:
-                from scipy.spatial.transform import Rotation
-
-                T[:3, :3] = Rotation.from_euler("xyz", [float(v) for v in origin.get("rpy", "0 0 0").split()]).as_matrix()
-                T[:3, 3] = [float(v) for v in origin.get("xyz", "0 0 0").split()]
-            hull = trimesh.load(urdf.parent / mesh.get("filename").replace("package://", ""), force="mesh").convex_hull
-            hull.apply_transform(T)
-            meshes[link.get("name")] = hull
+            hulls = []  # each collision element's convex hull in the link frame
+            for col in link.findall("collision"):
+                mesh, box = col.find("geometry/mesh"), col.find("geometry/box")
+                if mesh is not None:
+                    hull = trimesh.load(urdf.parent / mesh.get("filename").replace("package://", ""),
+                                        force="mesh").convex_hull
+                elif box is not None:
+                    hull = trimesh.creation.box([float(x) for x in box.get("size").split()])
+                else:
+                    continue
+                origin = col.find("origin")
+                if origin is not None:
+                    T = np.eye(4)
+                    T[:3, :3] = Rotation.from_euler("xyz", [float(x) for x in origin.get("rpy", "0 0 0").split()]
+                                                    ).as_matrix()
+                    T[:3, 3] = [float(x) for x in origin.get("xyz", "0 0 0").split()]
+                    hull.apply_transform(T)
+                hulls.append(hull)
+            if hulls:
+                meshes[link.get("name")] = hulls[0] if len(hulls) == 1 else trimesh.convex.convex_hull(
+                    np.concatenate([h.vertices for h in hulls]))
         p = kin.p
         names = {p.getJointInfo(kin.body, j, physicsClientId=kin.cid)[12].decode(): j
                  for j in range(p.getNumJoints(kin.body, physicsClientId=kin.cid))}
