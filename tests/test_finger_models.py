@@ -1,16 +1,39 @@
 """The Panda fingers' two collision models (taxpose_cli.planning.panda): ``ndf``, pybullet_data's finger.obj (the
-original benchmark's), and ``franka``, the manufacturer's boxes with a flat rubber tip. The franka URDF loads in
-PyBullet with the boxes where franka_description puts them, mirrored on the right finger; the planner's hull of a
+original benchmark's), and ``franka``, the manufacturer's boxes with a flat rubber tip. The franka URDF is written
+once into the cache, named by its text; it loads in PyBullet with the boxes where franka_description puts them, mirrored on the right finger; the planner's hull of a
 finger holds all of its boxes and reaches no further; its rubber tip meets a shallowly gripped wall square on,
 at the depth it was pressed in; and a bad model name is refused."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+import taxpose_cli.planning.panda as panda
 from taxpose_cli.planning.panda import (FINGERS, FRANKA_FINGER_BOXES, PandaGeometry, inside_hull, panda_client,
                                         urdf_path)
+
+
+@pytest.fixture(autouse=True)
+def _finger_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("TAXPOSE_PANDA_CACHE", str(tmp_path_factory.getbasetemp() / "panda"))
+    panda._franka_fingers_urdf.cache_clear()
+    yield
+    panda._franka_fingers_urdf.cache_clear()
+
+
+def test_the_franka_urdf_is_written_once_into_the_cache_and_named_by_its_text(tmp_path, monkeypatch):
+    monkeypatch.setenv("TAXPOSE_PANDA_CACHE", str(tmp_path))
+    panda._franka_fingers_urdf.cache_clear()
+    first = Path(urdf_path("franka"))
+    assert first.parent == tmp_path and [p.name for p in tmp_path.iterdir()] == [first.name]  # no temporary left
+    stamp = first.stat().st_mtime_ns
+    panda._franka_fingers_urdf.cache_clear()  # another process: finds the file, does not write it again
+    assert Path(urdf_path("franka")) == first and first.stat().st_mtime_ns == stamp
+    text = first.read_text()
+    assert text.count("<box ") == 8 and "finger.obj" in text and "package://" not in text  # visuals by path
 
 
 def _finger_frame(kin, link: int) -> np.ndarray:

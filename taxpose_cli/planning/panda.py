@@ -24,6 +24,7 @@ fingers' boxes) gets the hull of all of them: a little more than the physics' un
 from __future__ import annotations
 
 import functools
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -63,8 +64,8 @@ def pose_error(A: np.ndarray, B: np.ndarray) -> float:
 
 def urdf_path(fingers: str = "ndf") -> str:
     """The Panda's URDF with the fingers' collision model ``fingers`` (``FINGER_MODELS``): pybullet_data's own
-    file for ``ndf``; for ``franka``, a copy written once per process into a temporary folder (removed at exit),
-    its meshes pybullet_data's by absolute path and each finger's collision the boxes of ``FRANKA_FINGER_BOXES``."""
+    file for ``ndf``; for ``franka``, a copy in :func:`finger_cache`, its meshes pybullet_data's by absolute path
+    and each finger's collision the boxes of ``FRANKA_FINGER_BOXES``."""
     import pybullet_data
 
     if fingers not in FINGER_MODELS:
@@ -81,11 +82,18 @@ def _box_collision(xyz, rpy, size, side: float) -> ET.Element:
     return col
 
 
+def finger_cache() -> Path:
+    """Where the ``franka`` fingers' URDF is written: $TAXPOSE_PANDA_CACHE or ~/.cache/taxpose/panda."""
+    return Path(os.environ.get("TAXPOSE_PANDA_CACHE") or Path.home() / ".cache" / "taxpose" / "panda")
+
+
 @functools.lru_cache(maxsize=None)
 def _franka_fingers_urdf(source: str) -> str:
-    import atexit
-    import shutil
-    import tempfile
+    """The URDF of ``source`` with franka_description's fingers, in :func:`finger_cache`, named by a hash of its
+    text (which holds pybullet_data's folder): written once (atomically), read by every process after."""
+    import hashlib
+
+    from taxpose_cli.errors import atomic_path
 
     root = ET.parse(source).getroot()
     folder = Path(source).parent
@@ -99,10 +107,13 @@ def _franka_fingers_urdf(source: str) -> str:
             link.remove(col)
         for xyz, rpy, size in FRANKA_FINGER_BOXES:
             link.append(_box_collision(xyz, rpy, size, side))
-    tmp = Path(tempfile.mkdtemp(prefix="taxpose-panda-"))
-    atexit.register(shutil.rmtree, tmp, True)
-    out = tmp / "panda_franka_fingers.urdf"
-    ET.ElementTree(root).write(out)
+    text = ET.tostring(root, encoding="unicode")
+    out = finger_cache() / f"panda_franka_fingers_{hashlib.sha256(text.encode()).hexdigest()[:16]}.urdf"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = atomic_path(out)
+        tmp.write_text(text)
+        os.replace(tmp, out)
     return str(out)
 
 
