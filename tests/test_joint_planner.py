@@ -232,7 +232,7 @@ def test_cli_robot_plan_writes_a_joint_trajectory_that_carries_the_object(cli_fi
     res = _plan(root, "--pose", root / "pose.json", "--robot", "panda", "--start-joints", start, "-o", out)
     assert res.exit_code == 0, res.output
     rec = json.loads(out.read_text())
-    assert rec["status"] == "success" and rec["robot"]["name"] == "panda"
+    assert rec["status"] == "success" and rec["robot"]["name"] == "panda" and rec["robot"]["fingers"] == "ndf"
     joints = [np.array(q) for q in rec["joints"]]
     assert len(joints) == len(rec["poses"]) == len(rec["hand_poses"]) >= 3
     np.testing.assert_allclose(joints[0], arm.left, atol=1e-6)
@@ -251,6 +251,8 @@ def test_cli_robot_plan_outcomes_and_bad_options(cli_files, tmp_path):
                          (("--robot", "panda", "--start-joints", "0,0,0"), "--start-joints"),
                          (("--robot", "panda", "--start-joints", "0,0,0,1,0,0,0"), "--start-joints"),  # joint 4 > 0
                          (("--robot", "panda", "--start-joints", start, "--robot-base", "1,2"), "--robot-base"),
+                         (("--robot", "panda", "--start-joints", start, "--fingers", "robotiq"), "--fingers"),
+                         (("--fingers", "franka"), "--fingers"),
                          (("--start-joints", start), "--start-joints")):
         res = _plan(root, "--pose", root / "pose.json", *args, "-o", tmp_path / "bad.json")
         assert res.exit_code == 2 and option in res.output, (args, res.output)

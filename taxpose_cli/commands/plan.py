@@ -55,6 +55,8 @@ def plan(
                                                "(rad, comma-separated) at which the hand holds ACTION as observed."),
     joint_step: float = typer.Option(0.02, "--joint-step", help="With --robot: the most any joint moves (rad) "
                                      "between checked configurations."),
+    fingers: str = typer.Option("ndf", "--fingers", help="With --robot panda: the fingers' collision model, ndf "
+                                "(pybullet_data's finger.obj) or franka (franka_description's boxes, flat tips)."),
 ):
     """Plan a collision-free SE(3) path that moves ACTION from where it is to its goal relative to ANCHOR.
 
@@ -86,9 +88,11 @@ def plan(
                             ("--support-z", support_z, support_z is None or math.isfinite(support_z))):
         if not ok:
             raise TaxposeError(name, f"invalid value {value!r}")
-    arm = parse_robot(robot, robot_base, start_joints, joint_step) if robot is not None else None
+    arm = parse_robot(robot, robot_base, start_joints, joint_step, fingers) if robot is not None else None
     if robot is None and start_joints is not None:
         raise TaxposeError("--start-joints", "needs --robot")
+    if robot is None and fingers != "ndf":
+        raise TaxposeError("--fingers", "needs --robot")
     pts_a, pts_b = read_cloud(action), read_cloud(anchor)
     if pose is not None:
         T_goal, source = load_pose(pose), {"pose": str(pose)}
@@ -123,12 +127,12 @@ ARM_CONVENTION = ("each pose maps the action cloud's points, as observed, in the
                   "joint_step_rad; hand_poses: the panda_hand link's 4x4 pose at each waypoint.")
 
 
-def parse_robot(robot: str, base: str, start: Optional[str], step: float) -> dict:
-    """The --robot options as {name, base (4, 4), start (7,), step}; TaxposeError naming the option."""
+def parse_robot(robot: str, base: str, start: Optional[str], step: float, fingers: str = "ndf") -> dict:
+    """The --robot options as {name, base (4, 4), start (7,), step, fingers}; TaxposeError naming the option."""
     import numpy as np
 
     from taxpose_cli.errors import TaxposeError
-    from taxpose_cli.planning.panda import LOWER, UPPER
+    from taxpose_cli.planning.panda import FINGER_MODELS, LOWER, UPPER
 
     if robot not in ROBOTS:
         raise TaxposeError("--robot", f"unknown robot {robot!r}; available: {', '.join(ROBOTS)}")
@@ -155,7 +159,9 @@ def parse_robot(robot: str, base: str, start: Optional[str], step: float) -> dic
         raise TaxposeError("--start-joints", f"joint(s) {outside} outside the Panda's limits")
     if not (math.isfinite(step) and 0 < step <= 0.5):
         raise TaxposeError("--joint-step", f"expected 0 < step <= 0.5 rad, got {step!r}")
-    return {"name": robot, "base": T, "start": q, "step": step}
+    if fingers not in FINGER_MODELS:
+        raise TaxposeError("--fingers", f"unknown finger model {fingers!r}; available: {', '.join(FINGER_MODELS)}")
+    return {"name": robot, "base": T, "start": q, "step": step, "fingers": fingers}
 
 
 def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect", seed: int = 0,
@@ -176,7 +182,7 @@ def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect"
     from taxpose_cli.planning.collision import scene_meshes
 
     rec_a, rec_b, table_z, support_z = scene_meshes(pts_a, pts_b, voxel, support_z, support)
-    kin = panda_client(arm["base"])
+    kin = panda_client(arm["base"], arm.get("fingers", "ndf"))
     try:
         geo = PandaGeometry(kin)
         kin.set_joints(arm["start"], fingers=None)
@@ -201,6 +207,7 @@ def run_arm_plan(pts_a, pts_b, T_goal, arm: dict, *, planner: str = "RRTConnect"
         "planner": planner, "seed": seed, "checks": path.checks, "search_checks": path.search_checks,
         "max_checks": max_checks, "simplify_checks": simplify_checks,
         "robot": {"name": arm["name"], "urdf": "pybullet_data/franka_panda/panda.urdf",
+                  "fingers": kin.fingers,
                   "base": arm["base"].tolist(), "start_joints": arm["start"].tolist(),
                   "goal_hand_pose": H_goal.tolist(), "least_ik_error": least,
                   "checked_links": list(geo.links), "self_collision_pairs": len(checker.self_pairs),
