@@ -15,7 +15,8 @@ y is the closing axis, z the approach) and how far the point between the pads mo
     python scripts/slip_probe.py --fingers franka 29 33                # franka_description's finger model
 
 ``--set`` takes {"object": changeDynamics of the mug, "fingers": changeDynamics of both fingers, "engine":
-setPhysicsEngineParameter}, applied after the grasp, for the carry only. Run from the repository's root.
+setPhysicsEngineParameter}, applied after the grasp, for the carry only; an "engine" change outlives the trial
+(resetSimulation keeps the engine's parameters), so probe one trial a run with it. Run from the repository's root.
 """
 
 from __future__ import annotations
@@ -27,9 +28,12 @@ import json
 
 import numpy as np
 
+from taxpose_cli.planning.panda import FRANKA_FINGER_BOXES
+
 # the fingertips' ends in the hand frame: panda.urdf's finger joints at z 0.0584; collision finger.obj to z 0.0538,
-# franka_description's rubber tip to z 0.0545
-FINGERTIP_Z = {"ndf": 0.0584 + 0.0538, "franka": 0.0584 + 0.0545}
+# franka_description's rubber tip (the last of its boxes) to z 0.0545
+_TIP = FRANKA_FINGER_BOXES[-1]
+FINGERTIP_Z = {"ndf": 0.0584 + 0.0538, "franka": 0.0584 + _TIP[0][2] + _TIP[2][2] / 2}
 
 
 def rim_overlap(scene) -> float | None:
