@@ -15,8 +15,8 @@ y is the closing axis, z the approach) and how far the point between the pads mo
     python scripts/slip_probe.py --fingers franka 29 33                # franka_description's finger model
 
 ``--set`` takes {"object": changeDynamics of the mug, "fingers": changeDynamics of both fingers, "engine":
-setPhysicsEngineParameter}, applied after the grasp, for the carry only; an "engine" change outlives the trial
-(resetSimulation keeps the engine's parameters), so probe one trial a run with it. Run from the repository's root.
+setPhysicsEngineParameter}, applied after the grasp, for the carry only; an "engine" change may outlive the
+trial (resetSimulation keeps numSubSteps, though it resets numSolverIterations), so probe one trial a run with it. Run from the repository's root.
 """
 
 from __future__ import annotations
