@@ -153,6 +153,10 @@ results/executed/ndf_%_turns.json:
 results/executed/ndf_%_turns_franka.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka -o $@
+# ... and the same with the fingers squeezing 5 N, not the grasp's 50, while carrying (slip_diagnosis item 8)
+results/executed/ndf_%_turns_grip5.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

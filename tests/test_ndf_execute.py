@@ -131,6 +131,29 @@ def test_the_franka_fingers_reach_the_scene_and_the_planner_and_carry_the_oracle
     assert mp["kind"] == "success" and mp["held"] and mp["carry"] == "planned", mp
 
 
+def test_the_carry_grip_is_the_fingers_squeeze_while_carried_and_must_be_a_force(monkeypatch):
+    """carry_grip=5: through the carry each finger's motor pushes with 5 N (velocity control, stalled on the
+    mug), not the grasp's 50; the grasp itself is unchanged (the teleport's outcome as with the default)."""
+    import taxpose_ndf.execute as X
+    from taxpose_ndf.execute import ExecuteSettings
+    from taxpose_ndf.robot import FINGERS
+
+    pushed = []
+    drive = X._drive_joints
+
+    def recording(scene, qs, speed):
+        steps = drive(scene, qs, speed)
+        pushed.append([scene.p.getJointState(scene.robot.body, f, physicsClientId=scene.cid)[3] for f in FINGERS])
+        return steps
+
+    monkeypatch.setattr(X, "_drive_joints", recording)
+    records, r = _run({**_settings(), "arm": "planned", "carry_grip": 5.0}, [0])
+    assert records[0]["grasp"] and r["executed"]["carry_grip"] == 5.0
+    assert pushed and np.allclose(np.abs(pushed[-1]), 5.0, rtol=0.02), pushed  # stalled on the mug: all of it
+    with pytest.raises(ValueError, match="carry_grip"):
+        ExecuteSettings(carry_grip=0.0)
+
+
 @pytest.mark.parametrize("release_table", ["off", "solid"])
 def test_after_the_release_the_table_counts_only_under_the_stricter_check(monkeypatch, release_table):
     """As the original (ndf_robot's evaluate_ndf.py), the object's collisions with the table are off through the

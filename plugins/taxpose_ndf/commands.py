@@ -5,6 +5,8 @@ Only typer is imported here; PyBullet, trimesh and torch load when a command run
 
 from __future__ import annotations
 
+import math
+
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -167,6 +169,8 @@ def evaluate(
                                  "(as `taxpose predict --ensemble`)."),
     hold: Hold = typer.Option(Hold.friction, "--hold", help="How the hand holds the object while carrying it: "
                               "friction (the fingers alone) or constraint (a fixed joint, as NDF)."),
+    carry_grip: float = typer.Option(50.0, "--carry-grip", help="N each finger squeezes with while the object is "
+                                     "carried (the grasp's 50, the original's, unless set)."),
     release_table: ReleaseTable = typer.Option(ReleaseTable.off, "--release-table", help="After the executed "
                                                "place's release: off (as the original: the object's collisions with "
                                                "the table and the robot off through the wait; success if it touches "
@@ -238,6 +242,8 @@ def evaluate(
     width, height = _image_size(image_size, width, height)
     if trials < 1 or workers < 1:
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
+    if not (math.isfinite(carry_grip) and carry_grip > 0):
+        raise TaxposeError("--carry-grip", f"expected a force > 0 N, got {carry_grip!r}")
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
@@ -256,7 +262,7 @@ def evaluate(
                 "place_model": str(place_model), "workers": workers, "render": str(render) if render else None,
                 "objects": str(objects) if objects else None, "width": width, "height": height,
                 "device": device, "precision": precision, "executed": executed, "hold": hold, "arm": arm.value,
-                "fingers": fingers.value,
+                "fingers": fingers.value, "carry_grip": carry_grip,
                 "release_table": release_table.value,
                 "protocol": protocol,
                 "model_info": info}

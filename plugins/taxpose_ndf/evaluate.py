@@ -329,7 +329,8 @@ def run_trial(index: int) -> dict:
 
                 axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
             how = ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold), arm=s.get("arm", ExecuteSettings.arm),
-                                  release_table=s.get("release_table", ExecuteSettings.release_table))
+                                  release_table=s.get("release_table", ExecuteSettings.release_table),
+                                  carry_grip=s.get("carry_grip", ExecuteSettings.carry_grip))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
         if saved is not None:
@@ -440,6 +441,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
             executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
+                      "carry_grip": settings.get("carry_grip", ExecuteSettings.carry_grip),
                       "arm": settings.get("arm", ExecuteSettings.arm),
                       "release_table": settings.get("release_table", ExecuteSettings.release_table),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
@@ -465,7 +467,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
                         "the release, then left it or touched the floor, or with release_table solid the table), "
                         "misses (never touched it)",
             executed="attempted: trials with a grasp; hold: friction (the fingers alone) or constraint (a fixed "
-                     "hand-object joint while carried); seconds_mean, steps_mean: per attempted trial; "
+                     "hand-object joint while carried); carry_grip: N each finger squeezes with while carried; "
+                     "seconds_mean, steps_mean: per attempted trial; "
                      "place_turns: trials carried to a turn of the prediction about the peg, axes refused, tries "
                      "per trial")
     return out

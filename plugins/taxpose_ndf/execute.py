@@ -36,8 +36,8 @@ or a straight joint-space line where no IK solution is continuous along it, and 
 collision-checked: the simulation then finds the arm's collisions with the table and the rack.
 
 Execute (:func:`run_executed_place`): joint position control, step-based speeds, the fingers closing with
-velocity control and force 50 throughout; with ``hold="friction"`` (the default) the fingers alone hold the
-object while it is carried; ``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for
+velocity control and force 50 throughout (``carry_grip`` sets the force while carried); with
+``hold="friction"`` (the default) the fingers alone hold the object while it is carried; ``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for
 comparison. Then release (drop any constraint, open the fingers), move the hand 0.10 m back
 along its approach axis with the robot-object collisions off (as NDF does), turn the object-table collisions
 off too (as NDF does: ``release_table="off"``, the default) and simulate 960 steps; success if the object
@@ -81,6 +81,8 @@ class ExecuteSettings:
     jump: float = 0.5  # the most any joint may move (rad) between consecutive path poses
     hold: str = "friction"  # friction (the gear-coupled fingers alone, force 50) or constraint (a fixed
     # hand-object joint while carried, as NDF: it cannot slip or be knocked out, kept for comparison)
+    carry_grip: float = 50.0  # N each finger's motor squeezes with while carrying (closing at 0.1 m/s): the
+    # grasp's force (robot.CLOSE_FORCE, the original's) unless set; the original welds its carry, so has none
     carry_speed: float = 0.2  # m/s of the hand along the planned path
     approach_speed: float = 0.1  # m/s along the final approach
     turn_speed: float = 1.0  # rad/s at most
@@ -103,6 +105,8 @@ class ExecuteSettings:
             raise ValueError(f"release_table must be off or solid, got {self.release_table!r}")
         if self.arm not in ("planned", "follow"):
             raise ValueError(f"arm must be planned or follow, got {self.arm!r}")
+        if not (math.isfinite(self.carry_grip) and self.carry_grip > 0):
+            raise ValueError(f"carry_grip must be a force > 0 N, got {self.carry_grip!r}")
         if not (self.voxel > 0 and self.tolerance >= 0 and self.max_checks >= 1):
             raise ValueError(f"bad settings: voxel {self.voxel}, tolerance {self.tolerance}, "
                              f"max_checks {self.max_checks}")
@@ -805,6 +809,8 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
         hold = p.createConstraint(robot.body, HAND, scene.object, -1, p.JOINT_FIXED, [0, 0, 0], rel_pos, [0, 0, 0],
                                   parentFrameOrientation=rel_quat, physicsClientId=cid)
         p.changeConstraint(hold, maxForce=200.0, physicsClientId=cid)
+    p.setJointMotorControlArray(robot.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-0.1] * 2,
+                                forces=[s.carry_grip] * 2, physicsClientId=cid)  # the squeeze while carried
     if s.arm == "planned":
         steps = _drive_joints(scene, motion.carry, s.joint_speed)
     else:
