@@ -16,7 +16,8 @@ y is the closing axis, z the approach) and how far the point between the pads mo
 
 ``--set`` takes {"object": changeDynamics of the mug, "fingers": changeDynamics of both fingers, "engine":
 setPhysicsEngineParameter}, applied after the grasp, for the carry only; an "engine" change may outlive the
-trial (resetSimulation keeps numSubSteps, though it resets numSolverIterations), so probe one trial a run with it. Run from the repository's root.
+trial (resetSimulation keeps numSubSteps, though it resets numSolverIterations), so probe one trial a run with
+it. Run from the repository's root.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The Panda fingers' two collision models (taxpose_cli.planning.panda): ``ndf``, pybullet_data's finger.obj (the
 original benchmark's), and ``franka``, the manufacturer's boxes with a flat rubber tip. The franka URDF is written
-once into the cache, named by its text; it loads in PyBullet with the boxes where franka_description puts them, mirrored on the right finger; the planner's hull of a
-finger holds all of its boxes and reaches no further; its rubber tip meets a shallowly gripped wall square on,
+once into the cache, named by its text; it loads in PyBullet with the boxes where franka_description puts them,
+mirrored on the right finger; the planner's hull of a finger holds all of its boxes and reaches no further; its rubber tip meets a shallowly gripped wall square on,
 at the depth it was pressed in; and a bad model name is refused."""
 
 from __future__ import annotations

@@ -5,8 +5,6 @@ Only typer is imported here; PyBullet, trimesh and torch load when a command run
 
 from __future__ import annotations
 
-import math
-
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -242,8 +240,12 @@ def evaluate(
     width, height = _image_size(image_size, width, height)
     if trials < 1 or workers < 1:
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
-    if not (math.isfinite(carry_grip) and carry_grip > 0):
-        raise TaxposeError("--carry-grip", f"expected a force > 0 N, got {carry_grip!r}")
+    try:  # ExecuteSettings's check, now, not in the workers
+        from taxpose_ndf.execute import ExecuteSettings
+
+        ExecuteSettings(carry_grip=carry_grip)
+    except ValueError as err:
+        raise TaxposeError("--carry-grip", str(err)) from None
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads

@@ -37,8 +37,8 @@ collision-checked: the simulation then finds the arm's collisions with the table
 
 Execute (:func:`run_executed_place`): joint position control, step-based speeds, the fingers closing with
 velocity control and force 50 throughout (``carry_grip`` sets the force while carried); with
-``hold="friction"`` (the default) the fingers alone hold the object while it is carried; ``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for
-comparison. Then release (drop any constraint, open the fingers), move the hand 0.10 m back
+``hold="friction"`` (the default) the fingers alone hold the object while it is carried;
+``hold="constraint"`` (as NDF does) adds a fixed hand-object constraint, kept for comparison. Then release (drop any constraint, open the fingers), move the hand 0.10 m back
 along its approach axis with the robot-object collisions off (as NDF does), turn the object-table collisions
 off too (as NDF does: ``release_table="off"``, the default) and simulate 960 steps; success if the object
 touches the anchor and not the floor. With ``release_table="solid"`` (the earlier check) the robot and the
