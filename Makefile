@@ -8,7 +8,7 @@ ANCHOR ?= anchor.ply
 POSE ?= pose.json
 SET ?=
 
-.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf reproduce-ablations reproduce-partnet clean
+.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf carry-val reproduce-ablations reproduce-partnet clean
 
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0), the Debian package libusb-1.0-0"
@@ -157,6 +157,28 @@ results/executed/ndf_%_turns_franka.json:
 results/executed/ndf_%_turns_grip5.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 -o $@
+# the carry's squeeze chosen on validation (issue 19; slip_diagnosis item 9): the models' predictions on 100 val
+# trials recorded once (run with the default 50 N), then replayed with each carry force of CARRY_FORCES (N a finger)
+# and under the constraint hold; the val split shares no instance with the test trials
+CARRY_FORCES = 5 15
+carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json) results/val/ndf_mug_upright_constraint.json
+results/val/ndf_%.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
+	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) -o $@
+define carry_rule
+results/val/ndf_%_grip$(1).json: results/val/ndf_%.json
+	taxpose eval ndf --object $$(call obj,$$*) --pose $$(call phase,$$*) --split val --trials 100 --seed 0 \
+	--workers 2 --replay results/val/ndf_$$*.json --hold friction --place-turns --carry-grip $(1) -o $$@
+endef
+$(foreach f,$(CARRY_FORCES),$(eval $(call carry_rule,$(f))))
+results/val/ndf_%_constraint.json: results/val/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
+	--replay results/val/ndf_$*.json --hold constraint --place-turns -o $@
+# ... and the same with the place's final approach guarded: where the predicted goal is inside the anchor or the
+# table as reconstructed, it comes down the approach and stops on contact instead of failing (goal_in_collision)
+results/executed/ndf_%_guarded.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

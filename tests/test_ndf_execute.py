@@ -195,6 +195,67 @@ def test_a_goal_inside_the_table_is_refused_and_the_teleport_is_unchanged(monkey
     assert "executed" not in plain and r_off["place_mp"] is None and r_off["overall_mp"] is None
 
 
+@pytest.mark.parametrize("deep", [0.0, 0.005, 0.043, 0.12])
+def test_the_guarded_approach_stops_at_the_last_pose_within_the_tolerance(deep):
+    """A goal ``deep`` m under a slab's top: coming down from the farthest pre-place pose 5 mm at a time, the
+    approach stops at the last pose no more than the tolerance (1 cm) inside, one step above the first deeper
+    one; a goal within the tolerance is not moved, and one so deep that the approach starts inside is None."""
+    from taxpose_ndf.execute import GUARD_STEP, PREPLACE, guarded_stop
+
+    def depth(M):
+        return max(0.0, deep - M[2, 3])
+
+    stop = guarded_stop(depth, "slab", 0.01, GUARD_STEP)
+    if deep <= 0.01:
+        assert stop == 0.0
+    else:
+        assert deep - 0.01 <= stop < deep - 0.01 + GUARD_STEP + 1e-12
+        up = np.eye(4)
+        up[2, 3] = stop
+        below = up.copy()
+        below[2, 3] -= GUARD_STEP
+        assert depth(up) <= 0.01 < depth(below)
+    assert guarded_stop(lambda M: max(0.0, max(PREPLACE["slab"]) + 0.02 - M[2, 3]), "slab", 0.01, GUARD_STEP) is None
+
+
+class _FloorChecker:
+    """A stand-in for the place's CollisionChecker: the held points against a floor at z 0 (penetration: how far
+    the lowest moved point is below it)."""
+
+    def __init__(self, points):
+        self.points, self.checks = points, 0
+
+    def penetration_depth(self, T):
+        self.checks += 1
+        return max(0.0, -float((self.points @ T[:3, :3].T + T[:3, 3])[:, 2].min()))
+
+    def in_collision(self, T):
+        return self.penetration_depth(T) > 0
+
+
+def test_a_goal_inside_the_support_is_refused_unless_the_approach_is_guarded():
+    """A goal 4 cm into the floor: goal_in_collision as it is; with ``guarded`` the plan's goal (its last pose)
+    is the prediction raised along the slab's retreat axis to 1 cm deep at most, and the approach comes down to
+    it from a free pre-place pose without going deeper."""
+    from taxpose_ndf.execute import ExecuteSettings, plan_place
+
+    rng = np.random.default_rng(0)
+    held = rng.uniform(-0.03, 0.03, (200, 3)) + [0.5, 0.0, 0.10]
+    goal = np.eye(4)
+    goal[2, 3] = -(held[:, 2].min() + 0.04)  # the lowest point 4 cm under the floor
+    off = plan_place(held, held, goal, "slab", 0, ExecuteSettings(), search=False, checker=_FloorChecker(held))
+    assert off.status == "goal_in_collision" and off.goal_depth == pytest.approx(0.04)
+    on = plan_place(held, held, goal, "slab", 0, ExecuteSettings(guarded=True), search=False,
+                    checker=_FloorChecker(held))
+    assert on.status == "success", on.detail
+    assert 0.03 <= on.guarded <= 0.035 + 1e-9 and on.goal_depth <= 0.01  # within a step (5 mm) of 1 cm deep
+    np.testing.assert_allclose(on.poses[-1][2, 3] - goal[2, 3], on.guarded)
+    np.testing.assert_allclose(on.poses[-1][:3, :3], np.eye(3))
+    check = _FloorChecker(held)
+    assert max(check.penetration_depth(T) for T in on.poses[on.approach_from:]) <= 0.01
+    assert not check.in_collision(on.poses[on.approach_from])  # the pre-place pose is free
+
+
 @pytest.fixture(scope="module")
 def models(ndf_mug_models):
     return ndf_mug_models
@@ -217,16 +278,20 @@ def _invoke(models, out, *extra):
 
 def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     out = tmp_path / "r.json"
-    result = _invoke(models, out)  # --executed is the default
+    result = _invoke(models, out, "--guarded-place")  # --executed is the default
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     _check_counts(r)
     assert r["settings"]["executed"] is True and r["settings"]["hold"] == "friction"
+    assert r["settings"]["guarded"] is True and r["executed"]["guarded"] is True
+    assert r["executed"]["guarded_trials"] == sum(bool(((t.get("executed") or {}).get("plan") or {}).get("guarded"))
+                                                  for t in r["per_trial"])
     assert "overall_mp" in result.output
     result = _invoke(models, out, "--no-executed")
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     assert r["place_mp"] is None and r["overall_mp"] is None and "executed" not in r["per_trial"][0]
+    assert "guarded" not in r["settings"]  # off: absent
     assert "overall_mp: -" in result.output
     result = _invoke(models, tmp_path / "bad.json", "--hold", "glue")
     assert result.exit_code == 2 and "--hold" in result.output and not (tmp_path / "bad.json").exists()

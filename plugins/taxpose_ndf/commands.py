@@ -169,6 +169,10 @@ def evaluate(
                               "friction (the fingers alone) or constraint (a fixed joint, as NDF)."),
     carry_grip: float = typer.Option(50.0, "--carry-grip", help="N each finger squeezes with while the object is "
                                      "carried (the grasp's 50, the original's, unless set)."),
+    guarded_place: bool = typer.Option(False, "--guarded-place/--no-guarded-place", help="Where the predicted "
+                                       "place is inside the anchor or table as reconstructed, come down the "
+                                       "place's approach and stop on contact instead of failing it "
+                                       "(goal_in_collision)."),
     release_table: ReleaseTable = typer.Option(ReleaseTable.off, "--release-table", help="After the executed "
                                                "place's release: off (as the original: the object's collisions with "
                                                "the table and the robot off through the wait; success if it touches "
@@ -292,6 +296,8 @@ def evaluate(
         if grasp_spins is not None:
             settings["grasp_spins"] = grasp_spins
     settings["place_turns"] = place_turns  # absent in results made before the option: no turns
+    if guarded_place:  # absent when off, as ensemble
+        settings["guarded"] = True
     if unsegmented:
         settings["unsegmented"] = True
     if save_scenes:

@@ -330,7 +330,8 @@ def run_trial(index: int) -> dict:
                 axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
             how = ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold), arm=s.get("arm", ExecuteSettings.arm),
                                   release_table=s.get("release_table", ExecuteSettings.release_table),
-                                  carry_grip=s.get("carry_grip", ExecuteSettings.carry_grip))
+                                  carry_grip=s.get("carry_grip", ExecuteSettings.carry_grip),
+                                  guarded=s.get("guarded", ExecuteSettings.guarded))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
         if saved is not None:
@@ -442,10 +443,14 @@ def summarize(records: list[dict], settings: dict) -> dict:
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
             executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
                       "carry_grip": settings.get("carry_grip", ExecuteSettings.carry_grip),
+                      "guarded": settings.get("guarded", ExecuteSettings.guarded),
                       "arm": settings.get("arm", ExecuteSettings.arm),
                       "release_table": settings.get("release_table", ExecuteSettings.release_table),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
+        if settings.get("guarded"):  # how often the guarded approach stopped short of the prediction
+            short = [(r["executed"].get("plan") or {}).get("guarded") or 0.0 for r in tried]
+            out["executed"]["guarded_trials"] = sum(d > 0 for d in short)
         if settings.get("place_turns"):  # how often a turn about the peg was carried instead of the prediction
             turned = [r["executed"].get("place_turn") or {} for r in tried]
             out["executed"]["place_turns"] = {
@@ -468,6 +473,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
                         "misses (never touched it)",
             executed="attempted: trials with a grasp; hold: friction (the fingers alone) or constraint (a fixed "
                      "hand-object joint while carried); carry_grip: N each finger squeezes with while carried; "
+                     "guarded: the final approach stops on contact where the goal is inside the reconstructions "
+                     "(plan.guarded: how far short, m); "
                      "seconds_mean, steps_mean: per attempted trial; "
                      "place_turns: trials carried to a turn of the prediction about the peg, axes refused, tries "
                      "per trial")

@@ -67,6 +67,7 @@ RETREAT = {"rack": PEG_DIR, "slab": np.array([0.0, 0.0, 1.0])}  # world directio
 PREPLACE = {"rack": (0.12, 0.16, 0.20), "slab": (0.08, 0.12, 0.16)}  # metres tried in order (first free)
 EXTRA_SEEDS = 12  # random (fixed) IK seeds for the goal's configurations, beyond the robot's own (Robot.configurations)
 JOINT_STEP = 0.02  # rad: the spacing of the collision checks along a joint-space carry
+GUARD_STEP = 0.005  # m: the guarded approach's steps down the retreat axis (ExecuteSettings.guarded)
 
 
 @dataclass
@@ -83,6 +84,9 @@ class ExecuteSettings:
     # hand-object joint while carried, as NDF: it cannot slip or be knocked out, kept for comparison)
     carry_grip: float = 50.0  # N each finger's motor squeezes with while carrying (closing at 0.1 m/s): the
     # grasp's force (robot.CLOSE_FORCE, the original's) unless set; the original welds its carry, so has none
+    guarded: bool = False  # where the goal penetrates the reconstructions by more than the tolerance, stop the
+    # final approach on contact instead (a guarded move down the retreat axis: the last pose before the first that
+    # penetrates); off, such a goal fails as goal_in_collision
     carry_speed: float = 0.2  # m/s of the hand along the planned path
     approach_speed: float = 0.1  # m/s along the final approach
     turn_speed: float = 1.0  # rad/s at most
@@ -123,6 +127,7 @@ class PlacePlan:
     goal_depth: float = 0.0  # penetration (m) of the goal in the reconstructions
     approach_depth: float = 0.0  # deepest penetration (m) along the final approach
     path_length: float = 0.0  # centroid travel (m), carry + approach
+    guarded: float = 0.0  # how far (m) the guarded approach stopped short of the predicted goal (0: it did not)
     checker: object = field(default=None, repr=False)  # the CollisionChecker (action = the held object)
 
     def summary(self) -> dict:
@@ -176,9 +181,16 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
     def depth(T: np.ndarray) -> float:
         return checker.penetration_depth(T) if checker.in_collision(T) else 0.0
 
-    goal_depth = depth(goal_T_held)
-    if goal_depth > s.tolerance:
-        return PlacePlan("goal_in_collision", f"the goal penetrates by {goal_depth * 1000:.1f} mm",
+    goal_depth, short = depth(goal_T_held), 0.0
+    if goal_depth > s.tolerance and s.guarded:
+        short = guarded_stop(lambda M: depth(M @ goal_T_held), anchor, s.tolerance, GUARD_STEP)
+        if short is not None:
+            goal_T_held = _translation(short * RETREAT[anchor]) @ goal_T_held
+            goal_depth = depth(goal_T_held)
+    if goal_depth > s.tolerance or short is None:
+        depth_mm = goal_depth * 1000
+        return PlacePlan("goal_in_collision", f"the goal penetrates by {depth_mm:.1f} mm"
+                         + (", and so does the approach's first pose" if short is None else ""),
                          checks=checker.checks, goal_depth=goal_depth)
     for retreat in PREPLACE[anchor]:
         pre_T_held = _translation(retreat * RETREAT[anchor]) @ goal_T_held
@@ -213,7 +225,24 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
                          checks=checker.checks, goal_depth=goal_depth, approach_depth=deepest, preplace=retreat)
     poses = list(result.poses) + approach
     return PlacePlan("success", f"{result.message}; approach {retreat:.2f} m", poses, len(result.poses) - 1,
-                     retreat, checker.checks, goal_depth, deepest, length, checker)
+                     retreat, checker.checks, goal_depth, deepest, length, short, checker)
+
+
+def guarded_stop(depth, anchor: str, tolerance: float, step: float) -> float | None:
+    """Where a guarded final approach stops: coming down the retreat axis (RETREAT[anchor]) from the farthest
+    pre-place pose (PREPLACE[anchor]) toward the goal, at most ``step`` (m) at a time, the last pose before
+    the first that penetrates the reconstructions by more than ``tolerance``, as its distance (m) back from
+    the goal; ``depth(M)`` is the penetration of the goal moved by M (4, 4). None if the first pose already
+    does."""
+    top = max(PREPLACE[anchor])
+    n = max(1, math.ceil(top / step))
+    heights = [top * (1 - k / n) for k in range(n + 1)]  # top ... 0 (the goal)
+    if depth(_translation(top * RETREAT[anchor])) > tolerance:
+        return None
+    for above, h in zip(heights, heights[1:]):
+        if depth(_translation(h * RETREAT[anchor])) > tolerance:
+            return above
+    return 0.0
 
 
 # -- grasp choice with the arm in mind ------------------------------------------------------------------------
