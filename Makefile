@@ -161,7 +161,8 @@ results/executed/ndf_%_turns_grip5.json:
 # trials recorded once (run with the default 50 N), then replayed with each carry force of CARRY_FORCES (N a finger)
 # and under the constraint hold; the val split shares no instance with the test trials
 CARRY_FORCES = 5 15
-carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json) results/val/ndf_mug_upright_constraint.json
+carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json) results/val/ndf_mug_upright_constraint.json \
+	results/val/ndf_mug_upright_mass300g.json
 results/val/ndf_%.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
 	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) -o $@
@@ -174,6 +175,10 @@ $(foreach f,$(CARRY_FORCES),$(eval $(call carry_rule,$(f))))
 results/val/ndf_%_constraint.json: results/val/ndf_%.json
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
 	--replay results/val/ndf_$*.json --hold constraint --place-turns -o $@
+# ... and with the object weighing 0.3 kg from the carry's start, a mug's real weight (slip_diagnosis items 5, 9)
+results/val/ndf_%_mass300g.json: results/val/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
+	--replay results/val/ndf_$*.json --hold friction --place-turns --carry-mass 0.3 -o $@
 # ... and the same with the place's final approach guarded: where the predicted goal is inside the anchor or the
 # table as reconstructed, it comes down the approach and stops on contact instead of failing (goal_in_collision)
 results/executed/ndf_%_guarded.json:

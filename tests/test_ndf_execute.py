@@ -133,25 +133,30 @@ def test_the_franka_fingers_reach_the_scene_and_the_planner_and_carry_the_oracle
 
 def test_the_carry_grip_is_the_fingers_squeeze_while_carried_and_must_be_a_force(monkeypatch):
     """carry_grip=5: through the carry each finger's motor pushes with 5 N (velocity control, stalled on the
-    mug), not the grasp's 50; the grasp itself is unchanged (the teleport's outcome as with the default)."""
+    mug), not the grasp's 50; the grasp itself is unchanged (the teleport's outcome as with the default).
+    carry_mass=0.3: the mug weighs 0.3 kg through the carry, not its own 10 g."""
     import taxpose_ndf.execute as X
     from taxpose_ndf.execute import ExecuteSettings
     from taxpose_ndf.robot import FINGERS
 
-    pushed = []
+    pushed, masses = [], []
     drive = X._drive_joints
 
     def recording(scene, qs, speed):
         steps = drive(scene, qs, speed)
         pushed.append([scene.p.getJointState(scene.robot.body, f, physicsClientId=scene.cid)[3] for f in FINGERS])
+        masses.append(scene.p.getDynamicsInfo(scene.object, -1, physicsClientId=scene.cid)[0])
         return steps
 
     monkeypatch.setattr(X, "_drive_joints", recording)
-    records, r = _run({**_settings(), "arm": "planned", "carry_grip": 5.0}, [0])
-    assert records[0]["grasp"] and r["executed"]["carry_grip"] == 5.0
+    records, r = _run({**_settings(), "arm": "planned", "carry_grip": 5.0, "carry_mass": 0.3}, [0])
+    assert records[0]["grasp"] and r["executed"]["carry_grip"] == 5.0 and r["executed"]["carry_mass"] == 0.3
     assert pushed and np.allclose(np.abs(pushed[-1]), 5.0, rtol=0.02), pushed  # stalled on the mug: all of it
+    assert masses and np.allclose(masses, 0.3), masses
     with pytest.raises(ValueError, match="carry_grip"):
         ExecuteSettings(carry_grip=0.0)
+    with pytest.raises(ValueError, match="carry_mass"):
+        ExecuteSettings(carry_mass=-1.0)
 
 
 @pytest.mark.parametrize("release_table", ["off", "solid"])

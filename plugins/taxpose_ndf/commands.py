@@ -169,6 +169,9 @@ def evaluate(
                               "friction (the fingers alone) or constraint (a fixed joint, as NDF)."),
     carry_grip: float = typer.Option(50.0, "--carry-grip", help="N each finger squeezes with while the object is "
                                      "carried (the grasp's 50, the original's, unless set)."),
+    carry_mass: Optional[float] = typer.Option(None, "--carry-mass", help="kg the object weighs from the carry's "
+                                               "start (a diagnostic of the fingers' hold; its own 10 g, the "
+                                               "original's, unless set)."),
     guarded_place: bool = typer.Option(False, "--guarded-place/--no-guarded-place", help="Where the predicted "
                                        "place is inside the anchor or table as reconstructed, come down the "
                                        "place's approach and stop on contact instead of failing it "
@@ -250,6 +253,10 @@ def evaluate(
         ExecuteSettings(carry_grip=carry_grip)
     except ValueError as err:
         raise TaxposeError("--carry-grip", str(err)) from None
+    try:
+        ExecuteSettings(carry_mass=carry_mass)
+    except ValueError as err:
+        raise TaxposeError("--carry-mass", str(err)) from None
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
@@ -298,6 +305,8 @@ def evaluate(
     settings["place_turns"] = place_turns  # absent in results made before the option: no turns
     if guarded_place:  # absent when off, as ensemble
         settings["guarded"] = True
+    if carry_mass is not None:  # absent: the object's own mass
+        settings["carry_mass"] = carry_mass
     if unsegmented:
         settings["unsegmented"] = True
     if save_scenes:

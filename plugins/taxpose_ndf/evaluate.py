@@ -331,7 +331,8 @@ def run_trial(index: int) -> dict:
             how = ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold), arm=s.get("arm", ExecuteSettings.arm),
                                   release_table=s.get("release_table", ExecuteSettings.release_table),
                                   carry_grip=s.get("carry_grip", ExecuteSettings.carry_grip),
-                                  guarded=s.get("guarded", ExecuteSettings.guarded))
+                                  guarded=s.get("guarded", ExecuteSettings.guarded),
+                                  carry_mass=s.get("carry_mass", ExecuteSettings.carry_mass))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
         if saved is not None:
@@ -444,6 +445,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
                       "carry_grip": settings.get("carry_grip", ExecuteSettings.carry_grip),
                       "guarded": settings.get("guarded", ExecuteSettings.guarded),
+                      "carry_mass": settings.get("carry_mass", ExecuteSettings.carry_mass),
                       "arm": settings.get("arm", ExecuteSettings.arm),
                       "release_table": settings.get("release_table", ExecuteSettings.release_table),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
@@ -473,6 +475,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
                         "misses (never touched it)",
             executed="attempted: trials with a grasp; hold: friction (the fingers alone) or constraint (a fixed "
                      "hand-object joint while carried); carry_grip: N each finger squeezes with while carried; "
+                     "carry_mass: kg the object weighs from the carry's start (null: its own); "
                      "guarded: the final approach stops on contact where the goal is inside the reconstructions "
                      "(plan.guarded: how far short, m); "
                      "seconds_mean, steps_mean: per attempted trial; "

@@ -20,8 +20,8 @@ backed off from the goal along a fixed retreat (rack: up the peg's axis, past it
 and a straight final approach joins it to the goal. The goal and the approach's poses may penetrate the
 reconstructed anchor or the table by at most ``tolerance`` (1 cm). Statuses are the planner's:
 start_in_collision (the held object), goal_in_collision (the goal penetrates more than the tolerance, or no
-pre-place pose is free), no_path (no path within the check budget, or the final approach penetrates more
-than the tolerance).
+pre-place pose is free; with ``guarded`` the final approach instead stops on contact, :func:`guarded_stop`),
+no_path (no path within the check budget, or the final approach penetrates more than the tolerance).
 
 Arm (:func:`plan_arm`, ``arm="planned"``, the default): the arm's motion is planned in its joint space
 (``taxpose_cli.planning.joint_planner``): the goal's IK configurations are followed back along the final
@@ -84,6 +84,8 @@ class ExecuteSettings:
     # hand-object joint while carried, as NDF: it cannot slip or be knocked out, kept for comparison)
     carry_grip: float = 50.0  # N each finger's motor squeezes with while carrying (closing at 0.1 m/s): the
     # grasp's force (robot.CLOSE_FORCE, the original's) unless set; the original welds its carry, so has none
+    carry_mass: float | None = None  # kg of the object from the carry's start to the end of the trial (None: its
+    # own, the original's 10 g); a diagnostic of the solver's creep (slip_diagnosis items 5, 9), not the benchmark's
     guarded: bool = False  # where the goal penetrates the reconstructions by more than the tolerance, stop the
     # final approach on contact instead (a guarded move down the retreat axis: the last pose before the first that
     # penetrates); off, such a goal fails as goal_in_collision
@@ -111,6 +113,8 @@ class ExecuteSettings:
             raise ValueError(f"arm must be planned or follow, got {self.arm!r}")
         if not (math.isfinite(self.carry_grip) and self.carry_grip > 0):
             raise ValueError(f"carry_grip must be a force > 0 N, got {self.carry_grip!r}")
+        if self.carry_mass is not None and not (math.isfinite(self.carry_mass) and self.carry_mass > 0):
+            raise ValueError(f"carry_mass must be a mass > 0 kg, got {self.carry_mass!r}")
         if not (self.voxel > 0 and self.tolerance >= 0 and self.max_checks >= 1):
             raise ValueError(f"bad settings: voxel {self.voxel}, tolerance {self.tolerance}, "
                              f"max_checks {self.max_checks}")
@@ -840,6 +844,8 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
         p.changeConstraint(hold, maxForce=200.0, physicsClientId=cid)
     p.setJointMotorControlArray(robot.body, FINGERS, p.VELOCITY_CONTROL, targetVelocities=[-0.1] * 2,
                                 forces=[s.carry_grip] * 2, physicsClientId=cid)  # the squeeze while carried
+    if s.carry_mass is not None:
+        p.changeDynamics(scene.object, -1, mass=s.carry_mass, physicsClientId=cid)
     if s.arm == "planned":
         steps = _drive_joints(scene, motion.carry, s.joint_speed)
     else:
