@@ -247,16 +247,13 @@ def evaluate(
     width, height = _image_size(image_size, width, height)
     if trials < 1 or workers < 1:
         raise TaxposeError("--trials" if trials < 1 else "--workers", "expected at least 1")
-    try:  # ExecuteSettings's check, now, not in the workers
-        from taxpose_ndf.execute import ExecuteSettings
+    from taxpose_ndf.execute import ExecuteSettings
 
-        ExecuteSettings(carry_grip=carry_grip)
-    except ValueError as err:
-        raise TaxposeError("--carry-grip", str(err)) from None
-    try:
-        ExecuteSettings(carry_mass=carry_mass)
-    except ValueError as err:
-        raise TaxposeError("--carry-mass", str(err)) from None
+    for option, given in (("--carry-grip", {"carry_grip": carry_grip}), ("--carry-mass", {"carry_mass": carry_mass})):
+        try:  # ExecuteSettings's check, now, not in the workers
+            ExecuteSettings(**given)
+        except ValueError as err:
+            raise TaxposeError(option, str(err)) from None
     if out != "-":
         check_writable(out)  # now, not after the trials
     ObjectLibrary(object, objects).ids(split)  # a bad --object / --objects / --split fails before any model loads
