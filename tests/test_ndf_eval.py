@@ -105,7 +105,7 @@ def test_oracle_poses_succeed_so_the_frames_are_right(models, monkeypatch):
     assert r["place_at"]["0.00"] == 1.0
 
 
-@pytest.mark.parametrize("case", ["missing", "other_task", "empty_objects", "bad_pose", "bad_grip"])
+@pytest.mark.parametrize("case", ["missing", "other_task", "empty_objects", "bad_pose", "bad_grip", "bad_mass"])
 def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
     grasp, place = str(models["ndf.mug_grasp"]), str(models["ndf.mug_place"])
     extra = []
@@ -118,6 +118,8 @@ def test_bad_input_is_refused_with_exit_code_2(models, tmp_path, case):
         extra, message = ["--objects", str(tmp_path / "empty")], "no objects"
     elif case == "bad_grip":
         extra, message = ["--carry-grip", "0"], "--carry-grip"
+    elif case == "bad_mass":
+        extra, message = ["--carry-mass", "-0.3"], "--carry-mass"
     else:
         extra, message = ["--pose", "sideways"], "--pose"
     result = CliRunner().invoke(_app(), ["eval", "ndf", "--object", "mug", "--trials", "1", "--grasp-model", grasp,
