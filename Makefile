@@ -166,19 +166,19 @@ carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json
 results/val/ndf_%.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
 	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) -o $@
+# (expanded in each recipe, so $* is that rule's stem)
+val_replay = taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 \
+	--workers 2 --replay results/val/ndf_$*.json --place-turns
 define carry_rule
 results/val/ndf_%_grip$(1).json: results/val/ndf_%.json
-	taxpose eval ndf --object $$(call obj,$$*) --pose $$(call phase,$$*) --split val --trials 100 --seed 0 \
-	--workers 2 --replay results/val/ndf_$$*.json --hold friction --place-turns --carry-grip $(1) -o $$@
+	$$(val_replay) --hold friction --carry-grip $(1) -o $$@
 endef
 $(foreach f,$(CARRY_FORCES),$(eval $(call carry_rule,$(f))))
 results/val/ndf_%_constraint.json: results/val/ndf_%.json
-	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
-	--replay results/val/ndf_$*.json --hold constraint --place-turns -o $@
+	$(val_replay) --hold constraint -o $@
 # ... and with the object weighing 0.3 kg from the carry's start, a mug's real weight (slip_diagnosis items 5, 9)
 results/val/ndf_%_mass300g.json: results/val/ndf_%.json
-	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
-	--replay results/val/ndf_$*.json --hold friction --place-turns --carry-mass 0.3 -o $@
+	$(val_replay) --hold friction --carry-mass 0.3 -o $@
 # ... and the same with the place's final approach guarded: where the predicted goal is inside the anchor or the
 # table as reconstructed, it comes down the approach and stops on contact instead of failing (goal_in_collision)
 results/executed/ndf_%_guarded.json:

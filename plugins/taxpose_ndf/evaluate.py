@@ -100,6 +100,13 @@ def _init(settings: dict) -> None:
 
 
 REPLAY_MATCH = ("object", "pose", "split", "seed", "protocol", "width", "height", "objects")
+EXECUTE_KEYS = ("hold", "carry_grip", "guarded", "carry_mass", "arm", "release_table")  # settings -> ExecuteSettings
+
+
+def execute_settings(settings: dict) -> dict:
+    """The executed place's ExecuteSettings fields from an eval's ``settings``: those it names, else the defaults
+    (results made before an option have no key for it)."""
+    return {k: settings.get(k, getattr(ExecuteSettings, k)) for k in EXECUTE_KEYS}
 
 
 def load_replay(path: Path) -> dict:
@@ -328,11 +335,7 @@ def run_trial(index: int) -> dict:
                 from taxpose_ndf.execute import contact_cylinder
 
                 axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
-            how = ExecuteSettings(hold=s.get("hold", ExecuteSettings.hold), arm=s.get("arm", ExecuteSettings.arm),
-                                  release_table=s.get("release_table", ExecuteSettings.release_table),
-                                  carry_grip=s.get("carry_grip", ExecuteSettings.carry_grip),
-                                  guarded=s.get("guarded", ExecuteSettings.guarded),
-                                  carry_mass=s.get("carry_mass", ExecuteSettings.carry_mass))
+            how = ExecuteSettings(**execute_settings(s))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
         if saved is not None:
@@ -442,12 +445,7 @@ def summarize(records: list[dict], settings: dict) -> dict:
             overall_mp_strict=mean(g & np.array([bool(r["place_mp"] and r["executed"]["strict"]) for r in records])),
             outcomes_mp={k: outcomes_mp.get(k, 0) for k in ("success", "no_grasp", *EXECUTED_KINDS)},
             failures_mp={k: outcomes_mp.get(k, 0) for k in ("no_grasp", *EXECUTED_KINDS)},
-            executed={"attempted": len(tried), "hold": settings.get("hold", ExecuteSettings.hold),
-                      "carry_grip": settings.get("carry_grip", ExecuteSettings.carry_grip),
-                      "guarded": settings.get("guarded", ExecuteSettings.guarded),
-                      "carry_mass": settings.get("carry_mass", ExecuteSettings.carry_mass),
-                      "arm": settings.get("arm", ExecuteSettings.arm),
-                      "release_table": settings.get("release_table", ExecuteSettings.release_table),
+            executed={"attempted": len(tried), **execute_settings(settings),
                       "seconds_mean": float(np.mean(seconds)) if seconds else 0.0,
                       "steps_mean": float(np.mean([r["executed"].get("steps", 0) for r in tried])) if tried else 0.0})
         if settings.get("guarded"):  # how often the guarded approach stopped short of the prediction

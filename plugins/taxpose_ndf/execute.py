@@ -191,7 +191,7 @@ def plan_place(held_points: np.ndarray, anchor_points: np.ndarray, goal_T_held: 
         if short is not None:
             goal_T_held = _translation(short * RETREAT[anchor]) @ goal_T_held
             goal_depth = depth(goal_T_held)
-    if goal_depth > s.tolerance or short is None:
+    if goal_depth > s.tolerance:  # also where the guard found no stop (short None: the goal unmoved)
         return PlacePlan("goal_in_collision", f"the goal penetrates by {goal_depth * 1000:.1f} mm"
                          + (", and so does the approach's first pose" if short is None else ""),
                          checks=checker.checks, goal_depth=goal_depth)
