@@ -184,6 +184,14 @@ results/val/ndf_%_mass300g.json: results/val/ndf_%.json
 results/executed/ndf_%_guarded.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place -o $@
+# (chosen on validation: the val predictions replayed guarded, and guarded with the grasp chosen among its twins)
+results/val/ndf_%_guarded.json: results/val/ndf_%.json
+	$(val_replay) --hold friction --guarded-place -o $@
+results/val/ndf_%_guarded_twins.json: results/val/ndf_%.json
+	$(val_replay) --hold friction --guarded-place --grasp-twins -o $@
+# ... and guarded with the slab's place turned about the slab's normal where the arm cannot carry the prediction
+results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
+	$(val_replay) --hold friction --guarded-place --slab-turns -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

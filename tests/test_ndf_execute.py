@@ -175,11 +175,21 @@ def test_after_the_release_the_table_counts_only_under_the_stricter_check(monkey
     assert mp["kind"] == ("success" if release_table == "off" else "falls"), mp
 
 
-def test_oracle_bowl_demo_target_is_executed():
-    """The bowl's own demo target (upright on the slab, the hand above the rim) is in reach as it is."""
-    records, r = _run(_settings("bowl"), [0])
-    assert records[0]["executed"]["kind"] == "success", records[0]["executed"]
+def test_oracle_bowl_demo_target_is_executed_and_the_slabs_normal_is_fitted_under_it():
+    """The bowl's own demo target (upright on the slab, the hand above the rim) is in reach as it is. With
+    slab_turns, the axis its turns would take is fitted to the cameras' cloud of the slab: up, through the
+    slab's top under the bowl; the prediction is carried, so no turn is tried."""
+    from taxpose_ndf.scene import SLAB_TOP
+
+    records, r = _run({**_settings("bowl"), "slab_turns": True, "place_turns": True}, [0])
+    mp = records[0]["executed"]
+    assert mp["kind"] == "success", mp
     assert r["overall_mp"] == 1.0
+    axis = mp["place_turn"]["axis"]
+    assert "refused" not in axis and axis["direction"][2] > np.cos(np.radians(2.0)), axis
+    assert abs(axis["point"][2] - SLAB_TOP["ndf-original-v1"]) < 0.005
+    assert mp["place_turn"]["tried"] == [{"turn_deg": 0.0, "kind": "success"}] and mp["place_turn"]["chosen_deg"] == 0
+    assert r["executed"]["place_turns"]["turned"] == 0 and r["executed"]["place_turns"]["axis_refused"] == 0
 
 
 def test_a_goal_inside_the_table_is_refused_and_the_teleport_is_unchanged(monkeypatch):
@@ -283,12 +293,12 @@ def _invoke(models, out, *extra):
 
 def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     out = tmp_path / "r.json"
-    result = _invoke(models, out, "--guarded-place")  # --executed is the default
+    result = _invoke(models, out, "--guarded-place", "--slab-turns")  # --executed is the default
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     _check_counts(r)
     assert r["settings"]["executed"] is True and r["settings"]["hold"] == "friction"
-    assert r["settings"]["guarded"] is True and r["executed"]["guarded"] is True
+    assert r["settings"]["guarded"] is True and r["executed"]["guarded"] is True and r["settings"]["slab_turns"]
     assert r["executed"]["guarded_trials"] == sum(bool(((t.get("executed") or {}).get("plan") or {}).get("guarded"))
                                                   for t in r["per_trial"])
     assert "overall_mp" in result.output
@@ -296,7 +306,7 @@ def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     assert r["place_mp"] is None and r["overall_mp"] is None and "executed" not in r["per_trial"][0]
-    assert "guarded" not in r["settings"]  # off: absent
+    assert "guarded" not in r["settings"] and "slab_turns" not in r["settings"]  # off: absent
     assert "overall_mp: -" in result.output
     result = _invoke(models, tmp_path / "bad.json", "--hold", "glue")
     assert result.exit_code == 2 and "--hold" in result.output and not (tmp_path / "bad.json").exists()

@@ -1,13 +1,14 @@
 """The place's turns about the peg (issue 19): the peg's axis fitted to the rack's cloud, the turned places,
-and the choice among them (``taxpose_ndf.execute``: contact_cylinder, place_turns, choose_place_turn)."""
+and the choice among them (``taxpose_ndf.execute``: contact_cylinder, place_turns, choose_place_turn); and the
+slab's normal that a bowl or bottle turns about (contact_plane)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from taxpose_ndf.execute import (PLACE_RETRY, PLACE_TURNS_DEG, choose_place_turn, contact_cylinder, place_turns,
-                                 spin_about)
+from taxpose_ndf.execute import (PLACE_RETRY, PLACE_TURNS_DEG, choose_place_turn, contact_cylinder, contact_plane,
+                                 place_turns, spin_about)
 
 PEG_R, POST_R = 0.0086, 0.0229
 
@@ -73,6 +74,58 @@ def test_an_object_resting_on_a_flat_plate_has_no_axis():
     box = rng.uniform([-0.03, -0.03, 1.002], [0.03, 0.03, 1.06], (2000, 3))
     assert "refused" in contact_cylinder(plate, box)
     assert "refused" in contact_cylinder(plate, box + [1.0, 0, 0])  # nothing near the anchor at all
+
+
+def _slab(rng, tilt_deg: float, wall: bool):
+    """A slab's top as the cameras see it, tilted ``tilt_deg`` about x, with a wall rising from its back edge;
+    (points, its unit normal)."""
+    top = np.c_[rng.uniform(-0.15, 0.15, (8000, 2)), np.zeros(8000)]
+    P = np.concatenate([top, np.c_[rng.uniform(-0.15, 0.15, 3000), np.full(3000, 0.075),
+                                   rng.uniform(0, 0.3, 3000)]]) if wall else top
+    c, s = np.cos(np.radians(tilt_deg)), np.sin(np.radians(tilt_deg))
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    return P @ R.T + [0.5, -0.4, 1.06] + rng.normal(0, 0.0005, P.shape), R[:, 2]
+
+
+@pytest.mark.parametrize("tilt, wall", [(0.0, False), (0.0, True), (12.0, True)])
+def test_the_slabs_normal_is_fitted_under_the_placed_object(tilt, wall):
+    rng = np.random.default_rng(int(tilt))
+    A, n = _slab(rng, tilt, wall)
+    foot = np.array([0.03, 0.05, 0.0])  # a bottle 4 cm across 5 mm above the slab, 5 mm from the wall
+    R = np.array([[1, 0, 0], [0, np.cos(np.radians(tilt)), -np.sin(np.radians(tilt))],
+                  [0, np.sin(np.radians(tilt)), np.cos(np.radians(tilt))]])
+    bottle = _cylinder(rng, 3000, 0.02, R @ foot + [0.5, -0.4, 1.06] + 0.005 * n, n, 0.2)
+    axis = contact_plane(A, bottle)
+    assert "refused" not in axis, axis
+    assert axis["direction"] @ n > np.cos(np.radians(1.0))  # the slab's normal, pointing to the bottle
+    off = axis["point"] - (R @ foot + [0.5, -0.4, 1.06])
+    assert np.linalg.norm(off - (off @ n) * n) < 0.005  # through the middle of where it stands
+    assert axis["residual"] < 0.001
+    # a turn about it keeps every point's height over the true slab within a millimetre
+    G = spin_about(axis, np.radians(60))
+    moved = bottle @ G[:3, :3].T + G[:3, 3]
+    assert np.abs((moved - bottle) @ n).max() < 0.001
+
+
+def test_a_wall_or_nothing_is_no_rest_surface():
+    rng = np.random.default_rng(5)
+    wall = np.c_[rng.uniform(-0.1, 0.1, 6000), np.zeros(6000), rng.uniform(0.0, 0.3, 6000)] + [0.5, 0.0, 1.0]
+    beside = _cylinder(rng, 2000, 0.02, np.array([0.5, 0.012, 1.1]), [0, 0, 1.0], 0.1)  # its foot over the wall
+    assert "faces up" in contact_plane(wall, beside)["refused"]
+    assert "refused" in contact_plane(wall, beside + [0, 1.0, 0])  # nothing under it at all
+
+
+@pytest.mark.parametrize("height", [-0.03, 0.03])
+def test_a_place_inside_the_slab_or_above_it_finds_its_top(height):
+    """A place predicted 3 cm into the slab (its foot among the slab's front and the wall) or 3 cm above it."""
+    rng = np.random.default_rng(7)
+    A, n = _slab(rng, 0.0, True)
+    front = np.c_[rng.uniform(-0.15, 0.15, 2000), np.full(2000, -0.075), rng.uniform(-0.04, 0.0, 2000)]
+    A = np.concatenate([A, front + [0.5, -0.4, 1.06]])
+    bottle = _cylinder(rng, 3000, 0.02, np.array([0.5, -0.45, 1.06 + height]), [0, 0, 1.0], 0.2)  # by the edge
+    axis = contact_plane(A, bottle)
+    assert "refused" not in axis, axis
+    assert axis["direction"] @ n > np.cos(np.radians(2.0)) and abs(axis["point"][2] - 1.06) < 0.002
 
 
 def test_turns_keep_the_object_on_the_peg_and_come_smaller_first():

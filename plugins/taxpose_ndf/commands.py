@@ -209,6 +209,10 @@ def evaluate(
                                      "handle stays on the peg. Executed place only; the teleported place is the "
                                      "prediction's, and a trial whose prediction the arm can carry to is not "
                                      "changed."),
+    slab_turns: bool = typer.Option(False, "--slab-turns/--no-slab-turns", help="The same for a bowl or bottle on "
+                                    "the slab: where the arm cannot carry it to its predicted place, try the place "
+                                    "turned about the slab's normal (fitted to the slab's cloud) through where it "
+                                    "stands, 15° to 180° both ways: it rests on the slab the same."),
     save_scenes: Optional[Path] = typer.Option(None, "--save-scenes", help="Folder for each trial's scene cloud "
                                                "(trial_NNN_scene.ply: what the cameras saw, less the robot)."),
     unsegmented: bool = typer.Option(False, "--unsegmented", help="Give the models the cameras' whole scene (less "
@@ -300,6 +304,8 @@ def evaluate(
         if grasp_spins is not None:
             settings["grasp_spins"] = grasp_spins
     settings["place_turns"] = place_turns  # absent in results made before the option: no turns
+    if slab_turns:  # absent when off: turns about the peg only, as before the option
+        settings["slab_turns"] = True
     if guarded_place:  # absent when off, as ensemble
         settings["guarded"] = True
     if carry_mass is not None:  # absent: the object's own mass

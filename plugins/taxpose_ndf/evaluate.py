@@ -335,6 +335,10 @@ def run_trial(index: int) -> dict:
                 from taxpose_ndf.execute import contact_cylinder
 
                 axis = contact_cylinder(clouds["anchor"], apply_transform(T_p, clouds["object"]))
+            elif s.get("slab_turns") and scene.anchor == "slab":  # the slab's normal from its cloud
+                from taxpose_ndf.execute import contact_plane
+
+                axis = contact_plane(clouds["anchor"], apply_transform(T_p, clouds["object"]))
             how = ExecuteSettings(**execute_settings(s))
             mp = run_executed_place(scene, s["object"], T_p @ T_obj, clouds["object"], T_obj, clouds["anchor"],
                                     trial_seed(rec, PLAN_STREAM), how, axis).to_dict()
@@ -451,7 +455,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
         if settings.get("guarded"):  # how often the guarded approach stopped short of the prediction
             short = [(r["executed"].get("plan") or {}).get("guarded") or 0.0 for r in tried]
             out["executed"]["guarded_trials"] = sum(d > 0 for d in short)
-        if settings.get("place_turns"):  # how often a turn about the peg was carried instead of the prediction
+        if settings.get("place_turns") or settings.get("slab_turns"):  # how often a turn about the peg (or the
+            # slab's normal) was carried instead of the prediction
             turned = [r["executed"].get("place_turn") or {} for r in tried]
             out["executed"]["place_turns"] = {
                 "turned": sum(t.get("chosen_deg") not in (None, 0.0) for t in turned),
@@ -460,7 +465,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
         out["definitions"].update(
             place_mp="executed place, over the trials with a grasp: the object carried along a planned path (OMPL "
                      "RRTConnect + FCL on meshes from the dense clouds, to a pre-place pose, then a straight "
-                     "approach) to the predicted pose (or, with place_turns, a turn of it about the peg), released, "
+                     "approach) to the predicted pose (or, with place_turns, a turn of it about the peg; with "
+                     "slab_turns, about the slab's normal), released, "
                      "960 steps; success if it touches the rack/slab and not the floor (release_table off, as the "
                      "original: the table's collisions with the object off through the wait; solid: and not the "
                      "table)",
@@ -477,7 +483,8 @@ def summarize(records: list[dict], settings: dict) -> dict:
                      "guarded: the final approach stops on contact where the goal is inside the reconstructions "
                      "(plan.guarded: how far short, m); "
                      "seconds_mean, steps_mean: per attempted trial; "
-                     "place_turns: trials carried to a turn of the prediction about the peg, axes refused, tries "
+                     "place_turns: trials carried to a turn of the prediction about the peg (or the slab's normal), "
+                     "axes refused, tries "
                      "per trial")
     return out
 

@@ -527,10 +527,64 @@ def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> di
     return best
 
 
+PLANE_BAND = 0.004  # m: a support point within this of the fitted plane is on it
+PLANE_TRIES = 64  # random (seeded) triples of support points tried as the plane
+PLANE_MIN = 30  # points the plane must hold
+PLANE_UP = math.cos(math.radians(30))  # a rest surface faces up: its normal within 30° of the robot's up (+z)
+FOOT_HEIGHT = 0.03  # m: the placed object's points this near its lowest are its foot
+
+
+def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
+    """The axis about which an object placed as ``placed_points`` (N, 3, world) on a flat support (a bowl or
+    bottle on the slab) can turn and rest the same: the normal of the surface under it, fitted to the anchor's
+    cloud ``anchor_points`` (M, 3), through the middle of where it stands. Fitted to what the cameras saw, never
+    read from the simulator; only "up" is the robot's own (its base's +z).
+
+    The support region is the anchor's points under the placed object's foot (its points within FOOT_HEIGHT
+    of its lowest), at any height: within CONTACT_NEAR of the foot across the vertical. So a place predicted
+    inside the slab or above it still finds the slab's top; a wall beside it faces sideways, not up. Of
+    PLANE_TRIES planes through three of its points (a fixed seed: the same fit every run), the one facing up
+    within 30° with the most points within PLANE_BAND is refitted to those points (least squares); its normal,
+    turned up, is the ``direction``, and the mean of the points on it the ``point``. Returns those with
+    ``residual`` (RMS, m) and ``share`` (of the support region on the plane); ``refused`` names why where the
+    region or the plane holds fewer than PLANE_MIN points or no plane faces up."""
+    from scipy.spatial import cKDTree
+
+    A, X = np.asarray(anchor_points, dtype=float), np.asarray(placed_points, dtype=float)
+    foot = X[X[:, 2] < X[:, 2].min() + FOOT_HEIGHT]
+    dist, _ = cKDTree(foot[:, :2]).query(A[:, :2])
+    support = A[dist < CONTACT_NEAR]
+    if len(support) < PLANE_MIN:
+        return {"refused": f"{len(support)} anchor points under the placed object's foot"}
+    rng = np.random.default_rng(0)
+    best, best_on = None, 0
+    for _ in range(PLANE_TRIES):
+        a, b, c = support[rng.choice(len(support), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        if np.linalg.norm(n) < 1e-9 or abs(n[2]) / np.linalg.norm(n) < PLANE_UP:
+            continue
+        n /= np.linalg.norm(n)
+        on = int((np.abs((support - a) @ n) < PLANE_BAND).sum())
+        if on > best_on:
+            best, best_on = (a, n), on
+    if best is None or best_on < PLANE_MIN:
+        return {"refused": "no plane under the placed object faces up" if best is None
+                else f"the plane under the placed object holds {best_on} points"}
+    a, n = best
+    on = support[np.abs((support - a) @ n) < PLANE_BAND]
+    mid = on.mean(0)
+    refit = np.linalg.eigh(np.cov((on - mid).T))[1][:, 0]  # the least spread: the refitted plane's normal
+    refit = refit if refit[2] >= 0 else -refit
+    n = refit if refit[2] >= PLANE_UP else (n if n[2] >= 0 else -n)  # a strip of points: keep the tried plane
+    return {"point": mid, "direction": n, "residual": float(np.sqrt((((on - mid) @ n) ** 2).mean())),
+            "share": len(on) / len(support)}
+
+
 def place_turns(T_goal: np.ndarray, axis: dict | None,
                 turns_deg: tuple = PLACE_TURNS_DEG) -> list[tuple[float, np.ndarray]]:
-    """The object poses that keep the place ``T_goal`` (4, 4, world) on its peg: (turn in degrees, pose). The
-    prediction first; given the axis of the cylinder it rests on (:func:`contact_cylinder`, not refused), the
+    """The object poses that keep the place ``T_goal`` (4, 4, world) on its peg (or its slab): (turn in degrees,
+    pose). The prediction first; given the axis it rests on (the peg's, :func:`contact_cylinder`, or the slab's
+    normal, :func:`contact_plane`; not refused), the
     prediction turned about it by each of ``turns_deg``, positive first (180 once)."""
     out = [(0.0, T_goal)]
     if axis is not None and "refused" not in axis:
@@ -791,7 +845,7 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
 
     ``object_points`` (K, 3) is the object's dense cloud observed at its pose ``T_observed``, ``anchor_points``
     (M, 3) the anchor's; the object's pose now (held) comes from the simulation, the cloud is moved with it.
-    Given ``place_axis`` (:func:`contact_cylinder`), where the prediction's goal fails the plan or the arm
+    Given ``place_axis`` (:func:`contact_cylinder`, or :func:`contact_plane` on the slab), where the prediction's goal fails the plan or the arm
     (PLACE_RETRY), its turns about that axis (:func:`place_turns`) are tried in order and the first that the
     arm can carry to is executed; every try is recorded in ``place_turn``. The prediction's own plan is the
     same with or without the axis.
