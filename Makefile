@@ -134,29 +134,32 @@ $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # replayed as they are, never remade because a model's inputs are newer (`make reproduce-ndf` remakes them)
 # (Table 8's Overall_mp: the default hold, the fingers alone, without and with the place's turns about the peg;
 # the constraint hold and the grasp twins were measured with the earlier release check, the table solid, and
-# --release-table solid remakes them as committed)
+# --release-table solid remakes them as committed; the files before the guarded place and the slab's turns became
+# the default, on 2026-12-17, were made without them, and --no-guarded-place --no-slab-turns remake them so)
 results/executed/ndf_%_friction.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --no-place-turns -o $@
+	--replay results/ndf_$*.json --hold friction --no-place-turns --no-guarded-place --no-slab-turns -o $@
 results/executed/ndf_%_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold constraint --no-place-turns --release-table solid -o $@
+	--replay results/ndf_$*.json --hold constraint --no-place-turns --release-table solid \
+	--no-guarded-place --no-slab-turns -o $@
 # ... and with the grasp chosen among its twins (the flip; a bottle's spins about its fitted axis), the fingers alone
 results/executed/ndf_%_twins.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --grasp-twins --no-place-turns --release-table solid -o $@
+	--replay results/ndf_$*.json --hold friction --grasp-twins --no-place-turns --release-table solid \
+	--no-guarded-place --no-slab-turns -o $@
 # ... and with the mug's place turned about the peg where the arm cannot carry it to the prediction (the rack)
 results/executed/ndf_%_turns.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --no-guarded-place --no-slab-turns -o $@
 # ... and the same with the manufacturer's finger model (franka_description's flat rubber tips) for the whole trial
 results/executed/ndf_%_turns_franka.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka --no-guarded-place --no-slab-turns -o $@
 # ... and the same with the fingers squeezing 5 N, not the grasp's 50, while carrying (slip_diagnosis item 8)
 results/executed/ndf_%_turns_grip5.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 --no-guarded-place --no-slab-turns -o $@
 # the carry's squeeze chosen on validation (issue 19; slip_diagnosis item 9): the models' predictions on 100 val
 # trials recorded once (run with the default 50 N), then replayed with each carry force of CARRY_FORCES (N a finger)
 # and under the constraint hold; the val split shares no instance with the test trials
@@ -165,37 +168,40 @@ carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json
 	results/val/ndf_mug_upright_mass300g.json
 results/val/ndf_%.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
-	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) -o $@
+	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) \
+	--no-guarded-place --no-slab-turns -o $@
 # (expanded in each recipe, so $* is that rule's stem)
 val_replay = taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 \
 	--workers 2 --replay results/val/ndf_$*.json --place-turns
 define carry_rule
 results/val/ndf_%_grip$(1).json: results/val/ndf_%.json
-	$$(val_replay) --hold friction --carry-grip $(1) -o $$@
+	$$(val_replay) --hold friction --carry-grip $(1) --no-guarded-place --no-slab-turns -o $$@
 endef
 $(foreach f,$(CARRY_FORCES),$(eval $(call carry_rule,$(f))))
 results/val/ndf_%_constraint.json: results/val/ndf_%.json
-	$(val_replay) --hold constraint -o $@
+	$(val_replay) --hold constraint --no-guarded-place --no-slab-turns -o $@
 # ... and with the object weighing 0.3 kg from the carry's start, a mug's real weight (slip_diagnosis items 5, 9)
 results/val/ndf_%_mass300g.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --carry-mass 0.3 -o $@
+	$(val_replay) --hold friction --carry-mass 0.3 --no-guarded-place --no-slab-turns -o $@
 # ... and the same with the place's final approach guarded: where the predicted goal is inside the anchor or the
 # table as reconstructed, it comes down the approach and stops on contact instead of failing (goal_in_collision)
 results/executed/ndf_%_guarded.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place -o $@
-# (chosen on validation: the val predictions replayed guarded, and guarded with the grasp chosen among its twins)
+	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --no-slab-turns -o $@
+# ... and guarded with a bowl's or bottle's place turned about the slab's normal where the arm cannot carry the
+# prediction (Table 8's Overall_mp for the slab cells: the default pipeline since 2026-12-17)
+results/executed/ndf_%_guarded_slab.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --slab-turns -o $@
+# (both chosen on validation: the val predictions replayed guarded, then guarded with the slab's turns)
 results/val/ndf_%_guarded.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --guarded-place -o $@
-results/val/ndf_%_guarded_twins.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --guarded-place --grasp-twins -o $@
-# ... and guarded with the slab's place turned about the slab's normal where the arm cannot carry the prediction
+	$(val_replay) --hold friction --guarded-place --no-slab-turns -o $@
 results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --slab-turns -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold constraint --place-turns -o $@
+	--replay results/ndf_$*.json --hold constraint --place-turns --no-guarded-place --no-slab-turns -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \

@@ -293,7 +293,7 @@ def _invoke(models, out, *extra):
 
 def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     out = tmp_path / "r.json"
-    result = _invoke(models, out, "--guarded-place", "--slab-turns")  # --executed is the default
+    result = _invoke(models, out)  # --executed, --guarded-place and --slab-turns are the defaults
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     _check_counts(r)

@@ -172,10 +172,10 @@ def evaluate(
     carry_mass: Optional[float] = typer.Option(None, "--carry-mass", help="kg the object weighs from the carry's "
                                                "start (a diagnostic of the fingers' hold; its own 10 g, the "
                                                "original's, unless set)."),
-    guarded_place: bool = typer.Option(False, "--guarded-place/--no-guarded-place", help="Where the predicted "
+    guarded_place: bool = typer.Option(True, "--guarded-place/--no-guarded-place", help="Where the predicted "
                                        "place is inside the anchor or table as reconstructed, come down the "
                                        "place's approach and stop on contact instead of failing it "
-                                       "(goal_in_collision)."),
+                                       "(goal_in_collision; --no-guarded-place: fail it)."),
     release_table: ReleaseTable = typer.Option(ReleaseTable.off, "--release-table", help="After the executed "
                                                "place's release: off (as the original: the object's collisions with "
                                                "the table and the robot off through the wait; success if it touches "
@@ -209,7 +209,7 @@ def evaluate(
                                      "handle stays on the peg. Executed place only; the teleported place is the "
                                      "prediction's, and a trial whose prediction the arm can carry to is not "
                                      "changed."),
-    slab_turns: bool = typer.Option(False, "--slab-turns/--no-slab-turns", help="The same for a bowl or bottle on "
+    slab_turns: bool = typer.Option(True, "--slab-turns/--no-slab-turns", help="The same for a bowl or bottle on "
                                     "the slab: where the arm cannot carry it to its predicted place, try the place "
                                     "turned about the slab's normal (fitted to the slab's cloud) through where it "
                                     "stands, 15° to 180° both ways: it rests on the slab the same."),
@@ -304,9 +304,9 @@ def evaluate(
         if grasp_spins is not None:
             settings["grasp_spins"] = grasp_spins
     settings["place_turns"] = place_turns  # absent in results made before the option: no turns
-    if slab_turns:  # absent when off: turns about the peg only, as before the option
+    if slab_turns and executed:  # absent when off: turns about the peg only, as before the option
         settings["slab_turns"] = True
-    if guarded_place:  # absent when off, as ensemble
+    if guarded_place and executed:  # absent when off (and in results made before the option), as ensemble
         settings["guarded"] = True
     if carry_mass is not None:  # absent: the object's own mass
         settings["carry_mass"] = carry_mass

@@ -88,7 +88,8 @@ class ExecuteSettings:
     # own, the original's 10 g); a diagnostic of the solver's creep (slip_diagnosis items 5, 9), not the benchmark's
     guarded: bool = False  # where the goal penetrates the reconstructions by more than the tolerance, stop the
     # final approach on contact instead (a guarded move down the retreat axis: the last pose before the first that
-    # penetrates); off, such a goal fails as goal_in_collision
+    # penetrates); off, such a goal fails as goal_in_collision. `taxpose eval ndf` turns it on unless told not to
+    # (--no-guarded-place); off here, as in results made before the option, which have no "guarded" key
     carry_speed: float = 0.2  # m/s of the hand along the planned path
     approach_speed: float = 0.1  # m/s along the final approach
     turn_speed: float = 1.0  # rad/s at most
