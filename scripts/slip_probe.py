@@ -1,9 +1,10 @@
 """A diagnostic, not a benchmark: the executed place of chosen mug upright trials (the recorded predictions, the
-pipeline of results/executed/ndf_mug_upright_turns.json, one process) with one change to the carry's physics or
-settings, to see what the fingers' slip depends on. Per trial it prints how deep the rim sits between the pads,
-what a still hold does, the executed outcome with its slip (object against hand at the end, m + 0.1 rad), and
-where the slip went: the object's turn in the hand over the carry (degrees, about which axis of the hand frame:
-y is the closing axis, z the approach) and how far the point between the pads moved on the object (mm).
+pipeline of results/executed/ndf_mug_upright_turns.json, one process; --results another file's) with one change
+to the carry's physics or settings, to see what the fingers' slip depends on. Per trial it prints how deep the rim
+sits between the pads, what a still hold does, the executed outcome with its slip (object against hand at the end,
+m + 0.1 rad), and where the slip went: the object's turn in the hand over the carry (degrees, about which axis of
+the hand frame: y is the closing axis, z the approach) and how far the point between the pads moved on the object
+(mm).
 
     python scripts/slip_probe.py 0 8 12                               # as recorded
     python scripts/slip_probe.py --set '{"object": {"mass": 0.3}}' 0 8   # results/executed/slip_diagnosis.txt, 5
@@ -123,7 +124,7 @@ def main(args) -> None:
     execute.run_executed_place = probed  # run_trial imports it from the module at each call
     ev.run_grasp = deeper
     Robot.pads_near = pads_seen
-    with open("results/executed/ndf_mug_upright_turns.json") as f:
+    with open(args.results) as f:
         settings = {**json.load(f)["settings"], "workers": 1, "trials": 100, "fingers": args.fingers}
     ev._init(settings)
     for i in args.trials:
@@ -151,4 +152,6 @@ if __name__ == "__main__":
     ap.add_argument("--still-only", action="store_true", help="hold still only, no carry")
     ap.add_argument("--deeper", type=float, default=0.0, help="grasp this far (m) deeper along the approach")
     ap.add_argument("--fingers", choices=("ndf", "franka"), default="ndf", help="the fingers' collision model")
+    ap.add_argument("--results", default="results/executed/ndf_mug_upright_turns.json",
+                    help="the results.json whose settings and recorded predictions are probed")
     main(ap.parse_args())
