@@ -198,6 +198,9 @@ results/val/ndf_%_guarded.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --no-slab-turns -o $@
 results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --slab-turns -o $@
+# ... and the default pipeline with the grasp chosen among its twins (the issue-19 chooser, off by default)
+results/val/ndf_%_twins.json: results/val/ndf_%.json
+	$(val_replay) --hold friction --guarded-place --slab-turns --grasp-twins -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
