@@ -585,8 +585,8 @@ def place_turns(T_goal: np.ndarray, axis: dict | None,
                 turns_deg: tuple = PLACE_TURNS_DEG) -> list[tuple[float, np.ndarray]]:
     """The object poses that keep the place ``T_goal`` (4, 4, world) on its peg (or its slab): (turn in degrees,
     pose). The prediction first; given the axis it rests on (the peg's, :func:`contact_cylinder`, or the slab's
-    normal, :func:`contact_plane`; not refused), the
-    prediction turned about it by each of ``turns_deg``, positive first (180 once)."""
+    normal, :func:`contact_plane`; not refused), the prediction turned about it by each of ``turns_deg``,
+    positive first (180 once)."""
     out = [(0.0, T_goal)]
     if axis is not None and "refused" not in axis:
         for deg in turns_deg:
@@ -846,10 +846,10 @@ def run_executed_place(scene, category: str, T_goal: np.ndarray, object_points: 
 
     ``object_points`` (K, 3) is the object's dense cloud observed at its pose ``T_observed``, ``anchor_points``
     (M, 3) the anchor's; the object's pose now (held) comes from the simulation, the cloud is moved with it.
-    Given ``place_axis`` (:func:`contact_cylinder`, or :func:`contact_plane` on the slab), where the prediction's goal fails the plan or the arm
-    (PLACE_RETRY), its turns about that axis (:func:`place_turns`) are tried in order and the first that the
-    arm can carry to is executed; every try is recorded in ``place_turn``. The prediction's own plan is the
-    same with or without the axis.
+    Given ``place_axis`` (:func:`contact_cylinder`, or :func:`contact_plane` on the slab), where the prediction's
+    goal fails the plan or the arm (PLACE_RETRY), its turns about that axis (:func:`place_turns`) are tried in
+    order and the first that the arm can carry to is executed; every try is recorded in ``place_turn``. The
+    prediction's own plan is the same with or without the axis.
     """
     from taxpose_ndf.checks import strict_place
     from taxpose_ndf.robot import CLOSE_FORCE, FINGER_OPEN, FINGERS, HAND, pose_error
