@@ -8,19 +8,21 @@ ANCHOR ?= anchor.ply
 POSE ?= pose.json
 SET ?=
 
-.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf carry-val reproduce-ablations reproduce-partnet clean
+.PHONY: help install system-deps test check-fresh demo bench bench-gpu train predict reproduce-ndf table8-executed carry-val reproduce-ablations reproduce-partnet clean
 
 help:
 	@echo "make install                         install taxpose (CPU torch 2.13.0), the Debian package libusb-1.0-0"
 	@echo "                                     (as root; otherwise it says what to run) and test tools"
 	@echo "make demo                            the main job: install, a small mug-hanging set, 5 benchmark"
 	@echo "                                     trials with the shipped models, a table and pictures"
-	@echo "make test                            install, then run the test suite (~4 min on 2 cores)"
+	@echo "make test                            install, then run the test suite (~10 min on 2 cores)"
 	@echo "make check-fresh                     a clone, a fresh venv: make demo, predict on PLY/PCD/XYZ, a"
 	@echo "                                     2-step train, then the wheel in a second venv (~4 min)"
 	@echo "make reproduce-ndf                   NDF mug, bowl, bottle: demos, embeddings, grasp and place models"
 	@echo "                                     (~25 min each alone, ~40-60 two at once), int8 exports, 100-trial"
 	@echo "                                     evals, Table 7's curves (~4 h on 2 cores)"
+	@echo "make table8-executed                 Table 8's Overall_mp: the executed place replayed on the recorded"
+	@echo "                                     predictions, all six cells (~20 min each on 2 cores)"
 	@echo "make reproduce-ablations             Tables 5-7 on mug place: a run per ablated setting (the shipped recipe,"
 	@echo "                                     ~40 min each two at once with AMX bf16), 100 upright trials each, curves (~8 h)"
 	@echo "make reproduce-partnet               PartNet-Mobility: data, TAX-Pose GC, per goal, Goal Flow, Table 9"
@@ -160,6 +162,11 @@ results/executed/ndf_%_turns_franka.json:
 results/executed/ndf_%_turns_grip5.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 --no-guarded-place --no-slab-turns -o $@
+# Table 8's Overall_mp column, all six cells replayed on the recorded predictions (the mugs' files predate the guarded
+# place and the slab's turns, which change no mug trial: the README)
+TABLE8_EXECUTED = $(foreach c,mug_upright mug_arbitrary,results/executed/ndf_$(c)_turns.json) \
+	$(foreach c,bowl_upright bowl_arbitrary bottle_upright bottle_arbitrary,results/executed/ndf_$(c)_guarded_slab.json)
+table8-executed: $(TABLE8_EXECUTED)
 # the carry's squeeze chosen on validation (issue 19; slip_diagnosis item 9): the models' predictions on 100 val
 # trials recorded once (run with the default 50 N), then replayed with each carry force of CARRY_FORCES (N a finger)
 # and under the constraint hold; the val split shares no instance with the test trials
