@@ -162,9 +162,9 @@ results/executed/ndf_%_turns_franka.json:
 results/executed/ndf_%_turns_grip5.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 --no-guarded-place --no-slab-turns -o $@
-# Table 8's Overall_mp column, all six cells replayed on the recorded predictions (the mugs' files predate the guarded
-# place and the slab's turns, which change no mug trial: the README)
-TABLE8_EXECUTED = $(foreach c,mug_upright mug_arbitrary,results/executed/ndf_$(c)_turns.json) \
+# Table 8's Overall_mp column, all six cells replayed on the recorded predictions with the default pipeline (the
+# slab's turns do not apply to the mugs' rack)
+TABLE8_EXECUTED = $(foreach c,mug_upright mug_arbitrary,results/executed/ndf_$(c)_guarded.json) \
 	$(foreach c,bowl_upright bowl_arbitrary bottle_upright bottle_arbitrary,results/executed/ndf_$(c)_guarded_slab.json)
 table8-executed: $(TABLE8_EXECUTED)
 # the carry's squeeze chosen on validation (issue 19; slip_diagnosis item 9): the models' predictions on 100 val
