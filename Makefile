@@ -173,7 +173,10 @@ table8-executed: $(TABLE8_EXECUTED)
 CARRY_FORCES = 5 15
 carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json) results/val/ndf_mug_upright_constraint.json \
 	results/val/ndf_mug_upright_mass300g.json
-results/val/ndf_%.json:
+# (static pattern rules over the six cells: a pattern as wide as ndf_%.json would also claim, say,
+# ndf_mug_upright_guarded.json itself whenever its record is not there yet)
+NDF_CELLS = $(foreach o,$(NDF_OBJECTS),$(o)_upright $(o)_arbitrary)
+$(foreach c,$(NDF_CELLS),results/val/ndf_$(c).json): results/val/ndf_%.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
 	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) \
 	--no-guarded-place --no-slab-turns -o $@
@@ -208,6 +211,14 @@ results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
 # ... and the default pipeline with the grasp chosen among its twins (the issue-19 chooser, off by default)
 results/val/ndf_%_twins.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --slab-turns --grasp-twins -o $@
+# ... and on 100 more val trials (seed 1), recorded with the default pipeline, then replayed with the twins
+$(foreach c,$(NDF_CELLS),results/val/ndf_$(c)_seed1.json): results/val/ndf_%_seed1.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 1 --workers 2 \
+	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) \
+	--guarded-place --slab-turns -o $@
+results/val/ndf_%_seed1_twins.json: results/val/ndf_%_seed1.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 1 --workers 2 \
+	--replay $< --hold friction --place-turns --guarded-place --slab-turns --grasp-twins -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
