@@ -140,32 +140,36 @@ $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # the default, on 2026-12-17, were made without them, and --no-guarded-place --no-slab-turns remake them so)
 results/executed/ndf_%_friction.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --no-place-turns --no-guarded-place --no-slab-turns -o $@
+	--replay results/ndf_$*.json --hold friction --no-place-turns --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 results/executed/ndf_%_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold constraint --no-place-turns --release-table solid \
-	--no-guarded-place --no-slab-turns -o $@
+	--no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and with the grasp chosen among its twins (the flip; a bottle's spins about its fitted axis), the fingers alone
 results/executed/ndf_%_twins.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --grasp-twins --no-place-turns --release-table solid \
-	--no-guarded-place --no-slab-turns -o $@
+	--no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and with the mug's place turned about the peg where the arm cannot carry it to the prediction (the rack)
 results/executed/ndf_%_turns.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --no-guarded-place --no-slab-turns -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and the same with the manufacturer's finger model (franka_description's flat rubber tips) for the whole trial
 results/executed/ndf_%_turns_franka.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka --no-guarded-place --no-slab-turns -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --fingers franka --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and the same with the fingers squeezing 5 N, not the grasp's 50, while carrying (slip_diagnosis item 8)
 results/executed/ndf_%_turns_grip5.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 --no-guarded-place --no-slab-turns -o $@
-# Table 8's Overall_mp column, all six cells replayed on the recorded predictions with the default pipeline (the
-# slab's turns do not apply to the mugs' rack)
-TABLE8_EXECUTED = $(foreach c,mug_upright mug_arbitrary,results/executed/ndf_$(c)_guarded.json) \
-	$(foreach c,bowl_upright bowl_arbitrary bottle_upright bottle_arbitrary,results/executed/ndf_$(c)_guarded_slab.json)
+	--replay results/ndf_$*.json --hold friction --place-turns --carry-grip 5 --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
+NDF_CELLS = $(foreach o,$(NDF_OBJECTS),$(o)_upright $(o)_arbitrary)
+# Table 8 (Grasp, Place, Overall and Overall_mp), all six cells replayed on the recorded predictions with the
+# default pipeline of 2026-12-17, session 21: the guarded place, the place turned about the peg or the slab's
+# normal, and the grasp chosen among its twins; no pipeline flag, so these remake what today's defaults do
+$(foreach c,$(NDF_CELLS),results/executed/ndf_$(c)_default.json): results/executed/ndf_%_default.json:
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
+	--replay results/ndf_$*.json -o $@
+TABLE8_EXECUTED = $(foreach c,$(NDF_CELLS),results/executed/ndf_$(c)_default.json)
 table8-executed: $(TABLE8_EXECUTED)
 # the carry's squeeze chosen on validation (issue 19; slip_diagnosis item 9): the models' predictions on 100 val
 # trials recorded once (run with the default 50 N), then replayed with each carry force of CARRY_FORCES (N a finger)
@@ -175,39 +179,38 @@ carry-val: $(foreach f,$(CARRY_FORCES),results/val/ndf_mug_upright_grip$(f).json
 	results/val/ndf_mug_upright_mass300g.json
 # (static pattern rules over the six cells: a pattern as wide as ndf_%.json would also claim, say,
 # ndf_mug_upright_guarded.json itself whenever its record is not there yet)
-NDF_CELLS = $(foreach o,$(NDF_OBJECTS),$(o)_upright $(o)_arbitrary)
 $(foreach c,$(NDF_CELLS),results/val/ndf_$(c).json): results/val/ndf_%.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
 	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) \
-	--no-guarded-place --no-slab-turns -o $@
+	--no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # (expanded in each recipe, so $* is that rule's stem)
 val_replay = taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 \
 	--workers 2 --replay results/val/ndf_$*.json --place-turns
 define carry_rule
 results/val/ndf_%_grip$(1).json: results/val/ndf_%.json
-	$$(val_replay) --hold friction --carry-grip $(1) --no-guarded-place --no-slab-turns -o $$@
+	$$(val_replay) --hold friction --carry-grip $(1) --no-guarded-place --no-slab-turns --no-grasp-twins -o $$@
 endef
 $(foreach f,$(CARRY_FORCES),$(eval $(call carry_rule,$(f))))
 results/val/ndf_%_constraint.json: results/val/ndf_%.json
-	$(val_replay) --hold constraint --no-guarded-place --no-slab-turns -o $@
+	$(val_replay) --hold constraint --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and with the object weighing 0.3 kg from the carry's start, a mug's real weight (slip_diagnosis items 5, 9)
 results/val/ndf_%_mass300g.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --carry-mass 0.3 --no-guarded-place --no-slab-turns -o $@
+	$(val_replay) --hold friction --carry-mass 0.3 --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and the same with the place's final approach guarded: where the predicted goal is inside the anchor or the
 # table as reconstructed, it comes down the approach and stops on contact instead of failing (goal_in_collision)
 results/executed/ndf_%_guarded.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --no-slab-turns -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --no-slab-turns --no-grasp-twins -o $@
 # ... and guarded with a bowl's or bottle's place turned about the slab's normal where the arm cannot carry the
 # prediction (Table 8's Overall_mp for the slab cells: the default pipeline since 2026-12-17)
 results/executed/ndf_%_guarded_slab.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --slab-turns -o $@
+	--replay results/ndf_$*.json --hold friction --place-turns --guarded-place --slab-turns --no-grasp-twins -o $@
 # (both chosen on validation: the val predictions replayed guarded, then guarded with the slab's turns)
 results/val/ndf_%_guarded.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --guarded-place --no-slab-turns -o $@
+	$(val_replay) --hold friction --guarded-place --no-slab-turns --no-grasp-twins -o $@
 results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
-	$(val_replay) --hold friction --guarded-place --slab-turns -o $@
+	$(val_replay) --hold friction --guarded-place --slab-turns --no-grasp-twins -o $@
 # ... and the default pipeline with the grasp chosen among its twins (the issue-19 chooser, off by default)
 results/val/ndf_%_twins.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --slab-turns --grasp-twins -o $@
@@ -215,14 +218,14 @@ results/val/ndf_%_twins.json: results/val/ndf_%.json
 $(foreach c,$(NDF_CELLS),results/val/ndf_$(c)_seed1.json): results/val/ndf_%_seed1.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 1 --workers 2 \
 	--grasp-model $(call ndf_model,$(call obj,$*),grasp) --place-model $(call ndf_model,$(call obj,$*),place) \
-	--guarded-place --slab-turns -o $@
+	--guarded-place --slab-turns --no-grasp-twins -o $@
 results/val/ndf_%_seed1_twins.json: results/val/ndf_%_seed1.json
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 1 --workers 2 \
 	--replay $< --hold friction --place-turns --guarded-place --slab-turns --grasp-twins -o $@
 # ... and the same under the constraint hold: what the fingers' hold costs (for comparison, not Table 8)
 results/executed/ndf_%_turns_constraint.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
-	--replay results/ndf_$*.json --hold constraint --place-turns --no-guarded-place --no-slab-turns -o $@
+	--replay results/ndf_$*.json --hold constraint --place-turns --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
 # Table 7's curves: from scratch against pretrained embeddings, both 1000 steps of the earlier recipe
 runs/%_scratch/model.pt: data/ndf/%.h5 data/ndf/%_val.h5
 	taxpose train data/ndf/$*.h5 --val data/ndf/$*_val.h5 -o runs/$*_scratch $(NDF_CURVE_SET) \

@@ -111,13 +111,15 @@ def _cloud(points):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
-def ransac_plane(points: np.ndarray, distance: float, iterations: int,
-                 rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:
+def ransac_plane(points: np.ndarray, distance: float, iterations: int, rng: np.random.Generator,
+                 facing: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, float, np.ndarray]:
     """RANSAC's largest plane through ``points`` (K, 3): ``iterations`` planes through 3 points drawn from
     ``rng``, the one with the most points within ``distance`` kept (the first on a tie) and refitted to them by
-    least squares. Returns (unit n, d, inlier mask) with n · p + d = 0. Ours, not open3d's ``segment_plane``:
-    that one's multithreaded sampling gives other planes from the same seed (Open3D issue #7270), and the
-    segmentation must repeat exactly."""
+    least squares. With ``facing`` (a unit direction, a cosine), only planes whose normal lies within that
+    angle of the direction, either way, are candidates (the refit may then turn further). Returns (unit n, d,
+    inlier mask) with n · p + d = 0; ValueError where no candidate is a plane. Ours, not open3d's
+    ``segment_plane``: that one's multithreaded sampling gives other planes from the same seed (Open3D issue
+    #7270), and the segmentation must repeat exactly."""
     P = np.asarray(points, dtype=np.float64)
     idx = rng.integers(0, len(P), (iterations, 3))
     a, b, c = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
@@ -125,6 +127,12 @@ def ransac_plane(points: np.ndarray, distance: float, iterations: int,
     norms = np.linalg.norm(normals, axis=1)
     valid = norms > 1e-12  # three points on a line (or repeated) make no plane
     normals[valid] /= norms[valid, None]
+    if facing is not None:
+        direction, cosine = facing
+        valid &= np.abs(normals @ np.asarray(direction, dtype=np.float64)) >= cosine
+    if not valid.any():
+        raise ValueError("no plane through three of the points" + (" faces the direction" if facing is not None
+                                                                   else ""))
     offsets = -np.einsum("ij,ij->i", normals, a)
     best, best_count = 0, -1
     for start in range(0, iterations, 25):
@@ -145,7 +153,10 @@ def _fit_plane(points: np.ndarray, s: SegmentSettings, where) -> tuple[np.ndarra
     """The largest plane (n, d) with n · p + d = 0, n a unit normal turned toward ``s.up``."""
     rng = np.random.default_rng(s.seed)
     sample = points if len(points) <= RANSAC_SAMPLE else points[rng.choice(len(points), RANSAC_SAMPLE, replace=False)]
-    n, d, inliers = ransac_plane(sample, s.plane_distance, s.plane_iterations, rng)
+    try:
+        n, d, inliers = ransac_plane(sample, s.plane_distance, s.plane_iterations, rng)
+    except ValueError:
+        raise TaxposeError(where, f"no plane through the {len(sample)} points: they lie on a line") from None
     up = np.asarray(s.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     if n @ up < 0:

@@ -293,10 +293,11 @@ def _invoke(models, out, *extra):
 
 def test_the_eval_hook_reports_overall_mp_and_can_skip_it(models, tmp_path):
     out = tmp_path / "r.json"
-    result = _invoke(models, out)  # --executed, --guarded-place and --slab-turns are the defaults
+    result = _invoke(models, out)  # --executed, --guarded-place, --slab-turns and --grasp-twins are the defaults
     assert result.exit_code == 0, result.output
     r = json.loads(out.read_text())
     _check_counts(r)
+    assert r["settings"]["grasp_twins"] is True and "chosen" in r["per_trial"][0]["grasp_twin"]
     assert r["settings"]["executed"] is True and r["settings"]["hold"] == "friction"
     assert r["settings"]["guarded"] is True and r["executed"]["guarded"] is True and r["settings"]["slab_turns"]
     assert r["executed"]["guarded_trials"] == sum(bool(((t.get("executed") or {}).get("plan") or {}).get("guarded"))

@@ -254,3 +254,21 @@ def test_ransac_recovers_a_random_plane_among_outliers_and_repeats_exactly(seed)
     assert inliers[:3000].mean() > 0.99 and inliers[3000:].mean() < 0.02
     again = ransac_plane(P, 0.005, 200, np.random.default_rng(0))
     assert np.array_equal(again[0], n_fit) and again[1] == d_fit and np.array_equal(again[2], inliers)
+
+
+def test_ransac_facing_takes_the_largest_plane_that_faces_the_direction():
+    """A wall of 4000 points beside a floor of 1500: the largest plane is the wall; facing up within 30°, the
+    floor; facing a direction no plane has, a ValueError."""
+    from taxpose_cli.segmentation import ransac_plane
+
+    rng = np.random.default_rng(4)
+    wall = np.c_[rng.uniform(-0.2, 0.2, 4000), np.zeros(4000), rng.uniform(0.0, 0.4, 4000)]
+    floor = np.c_[rng.uniform(-0.2, 0.2, 1500), rng.uniform(-0.3, -0.02, 1500), np.full(1500, -0.05)]
+    P = np.r_[wall, floor]
+    n, _, inliers = ransac_plane(P, 0.004, 100, np.random.default_rng(0))
+    assert abs(n[1]) > 0.999 and inliers[:4000].all() and not inliers[4000:].any()
+    up = (np.array([0.0, 0.0, 1.0]), np.cos(np.radians(30)))
+    n, d, inliers = ransac_plane(P, 0.004, 100, np.random.default_rng(0), facing=up)
+    assert abs(n[2]) > 0.999 and abs(abs(d) - 0.05) < 1e-9 and inliers[4000:].all() and not inliers[:4000].any()
+    with pytest.raises(ValueError, match="faces"):
+        ransac_plane(floor, 0.004, 100, np.random.default_rng(0), facing=(np.array([1.0, 0.0, 0.0]), 0.9))

@@ -196,10 +196,10 @@ def evaluate(
     depth_dropout: float = typer.Option(0.0, "--depth-dropout", help="Fraction of camera pixels dropped at random."),
     flying_pixels: float = typer.Option(0.0, "--flying-pixels", help="Fraction of depth-edge pixels that fly: their "
                                         "depth blended toward the neighbour's across the edge."),
-    grasp_twins: bool = typer.Option(False, "--grasp-twins/--no-grasp-twins", help="Grasp the predicted hand "
+    grasp_twins: bool = typer.Option(True, "--grasp-twins/--no-grasp-twins", help="Grasp the predicted hand "
                                      "pose or a twin (turned 180° about the approach axis; a bottle's also spun "
                                      "about its axis), whichever the arm reaches better at pre-grasp, grasp, "
-                                     "lift, pre-place and place."),
+                                     "lift, pre-place and place (--no-grasp-twins: the prediction as it is)."),
     grasp_spins: Optional[int] = typer.Option(None, "--grasp-spins", min=0, help="With --grasp-twins, a bottle's "
                                               "grasp is spun about the bottle's axis (fitted to its cloud) in this "
                                               "many equal steps (default 8: every 45°; 0 or 1: the flip only)."),

@@ -150,7 +150,8 @@ def replay_poses(rec: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
         raise TaxposeError(_state["settings"]["replay"], f"trial {rec['trial']} is another scene there "
                                                          f"({old and old['instance']}, not {rec['instance']})")
     pose = lambda k: None if old[k] is None else np.asarray(old[k], dtype=np.float64)  # noqa: E731
-    return pose("T_grasp"), pose("T_place")
+    predicted = (old.get("grasp_twin") or {}).get("predicted")  # a twin was grasped: the model's own grasp
+    return (pose("T_grasp") if predicted is None else np.asarray(predicted, dtype=np.float64)), pose("T_place")
 
 
 def model_seed(settings: dict) -> int:
@@ -306,6 +307,7 @@ def run_trial(index: int) -> dict:
                                                  if s.get("arm") == "planned" else None,
                                                  axis=axis, spins=spins)
         if rec["grasp_twin"]["chosen"]:  # the prediction kept exactly: a grasp's physics tells 1e-16 apart
+            rec["grasp_twin"]["predicted"] = T_g.tolist()  # T_grasp is the twin grasped; a replay starts from this
             T_g = H @ np.linalg.inv(H0)
     if T_g is None:
         grasp = {"grasp": False, "lift": False, "ik_error": float("nan")}

@@ -544,12 +544,15 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
     The support region is the anchor's points under the placed object's foot (its points within FOOT_HEIGHT
     of its lowest), at any height: within CONTACT_NEAR of the foot across the vertical. So a place predicted
     inside the slab or above it still finds the slab's top; a wall beside it faces sideways, not up. Of
-    PLANE_TRIES planes through three of its points (a fixed seed: the same fit every run), the one facing up
-    within 30° with the most points within PLANE_BAND is refitted to those points (least squares); its normal,
-    turned up, is the ``direction``, and the mean of the points on it the ``point``. Returns those with
+    PLANE_TRIES planes through three of its points (``taxpose_cli.segmentation.ransac_plane``, a fixed seed: the
+    same fit every run), the one facing up within 30° with the most points within PLANE_BAND is refitted to those
+    points (least squares); its normal, turned up, is the ``direction``, and the mean of the points on it the
+    ``point``. Returns those with
     ``residual`` (RMS, m) and ``share`` (of the support region on the plane); ``refused`` names why where the
     region or the plane holds fewer than PLANE_MIN points or no plane faces up."""
     from scipy.spatial import cKDTree
+
+    from taxpose_cli.segmentation import ransac_plane
 
     A, X = np.asarray(anchor_points, dtype=float), np.asarray(placed_points, dtype=float)
     foot = X[X[:, 2] < X[:, 2].min() + FOOT_HEIGHT]
@@ -557,26 +560,19 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
     support = A[dist < CONTACT_NEAR]
     if len(support) < PLANE_MIN:
         return {"refused": f"{len(support)} anchor points under the placed object's foot"}
-    rng = np.random.default_rng(0)
-    best, best_on = None, 0
-    for _ in range(PLANE_TRIES):
-        a, b, c = support[rng.choice(len(support), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        if np.linalg.norm(n) < 1e-9 or abs(n[2]) / np.linalg.norm(n) < PLANE_UP:
-            continue
-        n /= np.linalg.norm(n)
-        on = int((np.abs((support - a) @ n) < PLANE_BAND).sum())
-        if on > best_on:
-            best, best_on = (a, n), on
-    if best is None or best_on < PLANE_MIN:
-        return {"refused": "no plane under the placed object faces up" if best is None
-                else f"the plane under the placed object holds {best_on} points"}
-    a, n = best
-    on = support[np.abs((support - a) @ n) < PLANE_BAND]
+    try:
+        n, _, inliers = ransac_plane(support, PLANE_BAND, PLANE_TRIES, np.random.default_rng(0),
+                                     facing=(np.array([0.0, 0.0, 1.0]), PLANE_UP))
+    except ValueError:
+        return {"refused": "no plane under the placed object faces up"}
+    if inliers.sum() < PLANE_MIN:
+        return {"refused": f"the plane under the placed object holds {int(inliers.sum())} points"}
+    n = n if n[2] >= 0 else -n
+    if n[2] < PLANE_UP:  # the refit of a strip of points can turn it
+        return {"refused": f"the plane under the placed object, refitted, is "
+                           f"{math.degrees(math.acos(min(1.0, n[2]))):.0f}° from up"}
+    on = support[inliers]
     mid = on.mean(0)
-    refit = np.linalg.eigh(np.cov((on - mid).T))[1][:, 0]  # the least spread: the refitted plane's normal
-    refit = refit if refit[2] >= 0 else -refit
-    n = refit if refit[2] >= PLANE_UP else (n if n[2] >= 0 else -n)  # a strip of points: keep the tried plane
     return {"point": mid, "direction": n, "residual": float(np.sqrt((((on - mid) @ n) ** 2).mean())),
             "share": len(on) / len(support)}
 
