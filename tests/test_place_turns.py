@@ -107,6 +107,21 @@ def test_the_slabs_normal_is_fitted_under_the_placed_object(tilt, wall):
     assert np.abs((moved - bottle) @ n).max() < 0.001
 
 
+def test_a_foot_at_the_slabs_edge_finds_its_top_not_a_plane_through_the_corner():
+    """A bottle standing at the slab's front edge: the cameras see a strip of the top 1.5 cm deep and the slab's
+    front face below it, 10 cm of it, four times as many points. The fit is the top within 1°, at its height,
+    not a plane tilted through the edge that holds strips of both."""
+    rng = np.random.default_rng(11)
+    n_top, n_front = 400, 1600
+    top = np.c_[rng.uniform(0.47, 0.53, n_top), rng.uniform(-0.44, -0.425, n_top), np.full(n_top, 1.06)]
+    front = np.c_[rng.uniform(0.47, 0.53, n_front), np.full(n_front, -0.44), rng.uniform(0.96, 1.06, n_front)]
+    A = np.concatenate([top, front]) + rng.normal(0, 0.0005, (n_top + n_front, 3))
+    bottle = _cylinder(rng, 3000, 0.02, np.array([0.5, -0.43, 1.062]), [0, 0, 1.0], 0.2)
+    axis = contact_plane(A, bottle)
+    assert "refused" not in axis, axis
+    assert axis["direction"][2] > np.cos(np.radians(1.0)) and abs(axis["point"][2] - 1.06) < 0.002
+
+
 def test_a_wall_or_nothing_is_no_rest_surface():
     rng = np.random.default_rng(5)
     wall = np.c_[rng.uniform(-0.1, 0.1, 6000), np.zeros(6000), rng.uniform(0.0, 0.3, 6000)] + [0.5, 0.0, 1.0]

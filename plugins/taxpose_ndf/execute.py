@@ -530,6 +530,7 @@ def contact_cylinder(anchor_points: np.ndarray, placed_points: np.ndarray) -> di
 
 PLANE_BAND = 0.004  # m: a support point within this of the fitted plane is on it
 PLANE_TRIES = 64  # random (seeded) triples of support points tried as the plane
+NORMAL_NEIGHBOURS = 16  # a support point's surface normal: the least-spread axis of it and its nearest neighbours
 PLANE_MIN = 30  # points the plane must hold
 PLANE_UP = math.cos(math.radians(30))  # a rest surface faces up: its normal within 30° of the robot's up (+z)
 FOOT_HEIGHT = 0.03  # m: the placed object's points this near its lowest are its foot
@@ -543,7 +544,10 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
 
     The support region is the anchor's points under the placed object's foot (its points within FOOT_HEIGHT
     of its lowest), at any height: within CONTACT_NEAR of the foot across the vertical. So a place predicted
-    inside the slab or above it still finds the slab's top; a wall beside it faces sideways, not up. Of
+    inside the slab or above it still finds the slab's top; a wall beside it faces sideways, not up. Only its
+    points whose surface faces up within 30° (each point's normal from its NORMAL_NEIGHBOURS nearest) are fitted:
+    with the slab's front and a wall in the region, a plane through the corner could hold more points than the
+    top (27° off in 1 of 83 bottle arbitrary test fits before this filter). Of
     PLANE_TRIES planes through three of its points (``taxpose_cli.segmentation.ransac_plane``, a fixed seed: the
     same fit every run), the one facing up within 30° with the most points within PLANE_BAND is refitted to those
     points (least squares); its normal, turned up, is the ``direction``, and the mean of the points on it the
@@ -560,8 +564,14 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
     support = A[dist < CONTACT_NEAR]
     if len(support) < PLANE_MIN:
         return {"refused": f"{len(support)} anchor points under the placed object's foot"}
+    _, near = cKDTree(support).query(support, k=min(NORMAL_NEIGHBOURS, len(support)))
+    local = support[near] - support[near].mean(axis=1, keepdims=True)
+    normals = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))[1][:, :, 0]
+    up = support[np.abs(normals[:, 2]) >= PLANE_UP]  # the surfaces facing up: not the slab's front, not a wall
+    if len(up) < PLANE_MIN:
+        return {"refused": f"no surface under the placed object faces up ({len(up)} of {len(support)} points)"}
     try:
-        n, _, inliers = ransac_plane(support, PLANE_BAND, PLANE_TRIES, np.random.default_rng(0),
+        n, _, inliers = ransac_plane(up, PLANE_BAND, PLANE_TRIES, np.random.default_rng(0),
                                      facing=(np.array([0.0, 0.0, 1.0]), PLANE_UP))
     except ValueError:
         return {"refused": "no plane under the placed object faces up"}
@@ -571,7 +581,7 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
     if n[2] < PLANE_UP:  # the refit of a strip of points can turn it
         return {"refused": f"the plane under the placed object, refitted, is "
                            f"{math.degrees(math.acos(min(1.0, n[2]))):.0f}° from up"}
-    on = support[inliers]
+    on = up[inliers]
     mid = on.mean(0)
     return {"point": mid, "direction": n, "residual": float(np.sqrt((((on - mid) @ n) ** 2).mean())),
             "share": len(on) / len(support)}
