@@ -195,6 +195,8 @@ def _one_bottle_trial(monkeypatch, tmp_path_factory, **extra) -> tuple[dict, dic
 
 
 def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen_twin(tmp_path_factory, monkeypatch):
+    import taxpose_ndf.evaluate as E
+
     rec, seen = _one_bottle_trial(monkeypatch, tmp_path_factory)
     twin = rec["grasp_twin"]
     assert "grasp_axis_refused" not in rec and twin["axis"]["residual"] < AXIS_RESIDUAL
@@ -205,9 +207,8 @@ def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen
     chosen = grasp_twins(H_pred, axis)[twin["chosen"]]
     assert (chosen[0], chosen[1]) == (twin["chosen_spin_deg"], twin["chosen_flipped"])
     np.testing.assert_allclose(np.array(rec["T_grasp"]) @ seen["H0"], chosen[2], atol=1e-9)  # what was grasped
-    assert twin["chosen"]  # this trial grasps a twin: the model's own grasp is kept beside it, and a replay of
-    import taxpose_ndf.evaluate as E  # the record starts from that
-
+    # this trial grasps a twin: the model's own grasp is kept beside it, and a replay of the record starts from that
+    assert twin["chosen"]
     np.testing.assert_array_equal(np.array(twin["predicted"]), seen["T_grasp"])
     monkeypatch.setitem(E._state, "replay", {0: rec})
     monkeypatch.setitem(E._state, "settings", {"replay": "r.json"})
