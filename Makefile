@@ -214,6 +214,10 @@ results/val/ndf_%_guarded_slab.json: results/val/ndf_%.json
 # ... and the default pipeline with the grasp chosen among its twins (the issue-19 chooser, off by default)
 results/val/ndf_%_twins.json: results/val/ndf_%.json
 	$(val_replay) --hold friction --guarded-place --slab-turns --grasp-twins -o $@
+# ... and with every default of today (no pipeline flag: since session 21 the twins and the slab's up-facing fit)
+$(foreach c,$(NDF_CELLS),results/val/ndf_$(c)_default.json): results/val/ndf_%_default.json: results/val/ndf_%.json
+	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 0 --workers 2 \
+	--replay $< -o $@
 # ... and on 100 more val trials (seed 1), recorded with the default pipeline, then replayed with the twins
 $(foreach c,$(NDF_CELLS),results/val/ndf_$(c)_seed1.json): results/val/ndf_%_seed1.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --split val --trials 100 --seed 1 --workers 2 \
