@@ -137,7 +137,8 @@ $(foreach o,$(NDF_OBJECTS),$(eval $(call ndf_rules,$(o))))
 # (Table 8's Overall_mp: the default hold, the fingers alone, without and with the place's turns about the peg;
 # the constraint hold and the grasp twins were measured with the earlier release check, the table solid, and
 # --release-table solid remakes them as committed; the files before the guarded place and the slab's turns became
-# the default, on 2026-12-17, were made without them, and --no-guarded-place --no-slab-turns remake them so)
+# the default, on 2026-12-17, were made without them, and --no-guarded-place --no-slab-turns remake them so; the
+# files before the grasp's twins became the default, in session 21, likewise with --no-grasp-twins)
 results/executed/ndf_%_friction.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --no-place-turns --no-guarded-place --no-slab-turns --no-grasp-twins -o $@
@@ -149,7 +150,7 @@ results/executed/ndf_%_constraint.json:
 results/executed/ndf_%_twins.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \
 	--replay results/ndf_$*.json --hold friction --grasp-twins --no-place-turns --release-table solid \
-	--no-guarded-place --no-slab-turns --no-grasp-twins -o $@
+	--no-guarded-place --no-slab-turns -o $@
 # ... and with the mug's place turned about the peg where the arm cannot carry it to the prediction (the rack)
 results/executed/ndf_%_turns.json:
 	taxpose eval ndf --object $(call obj,$*) --pose $(call phase,$*) --trials 100 --seed 0 --workers 2 \

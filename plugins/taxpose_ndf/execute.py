@@ -547,7 +547,7 @@ def contact_plane(anchor_points: np.ndarray, placed_points: np.ndarray) -> dict:
     inside the slab or above it still finds the slab's top; a wall beside it faces sideways, not up. Only its
     points whose surface faces up within 30° (each point's normal from its NORMAL_NEIGHBOURS nearest) are fitted:
     with the slab's front and a wall in the region, a plane through the corner could hold more points than the
-    top (27° off in 1 of 83 bottle arbitrary test fits before this filter). Of
+    top (26.6° and 21.4° off in 2 of 83 bottle arbitrary test fits before this filter). Of
     PLANE_TRIES planes through three of its points (``taxpose_cli.segmentation.ransac_plane``, a fixed seed: the
     same fit every run), the one facing up within 30° with the most points within PLANE_BAND is refitted to those
     points (least squares); its normal, turned up, is the ``direction``, and the mean of the points on it the
