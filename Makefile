@@ -253,7 +253,7 @@ results/pretrain_curves_%.png: runs/mug_%_pretrained/model.pt runs/mug_%_scratch
 # also Table 7's from-scratch run (python -m taxpose_cli.time_to_bar on it and on runs/mug_place).
 # The 16-dim row pretrains 16-dim embeddings (data/emb/<category>_16.pt).
 ABLATIONS ?= dot noresid uniform frozen scratch mlp emb16 nodisp nocorr nocons scaled \
-	full_s1 noresid_s1 mlp_s1 frozen_s1
+	full_s1 noresid_s1 mlp_s1 frozen_s1 emb16_s1
 ABL_SET_dot = --set model.correspondence=dot
 ABL_SET_noresid = --set model.residuals=false
 ABL_SET_uniform = --set model.weights=uniform
@@ -270,6 +270,7 @@ ABL_SET_full_s1 = --set train.seed=1
 ABL_SET_noresid_s1 = $(ABL_SET_noresid) --set train.seed=1
 ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
 ABL_SET_frozen_s1 = $(ABL_SET_frozen) --set train.seed=1
+ABL_SET_emb16_s1 = $(ABL_SET_emb16) --set train.seed=1
 ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
 ABL_PRE_dot = $(call ABL_PRE,)
 ABL_PRE_noresid = $(call ABL_PRE,)
@@ -282,22 +283,46 @@ ABL_PRE_full_s1 = $(call ABL_PRE,)
 ABL_PRE_noresid_s1 = $(call ABL_PRE,)
 ABL_PRE_mlp_s1 = $(call ABL_PRE,)
 ABL_PRE_frozen_s1 = $(call ABL_PRE,)
+ABL_PRE_emb16_s1 = $(call ABL_PRE,_16)
 ABL_PRE_nodisp = $(call ABL_PRE,)
 ABL_PRE_nocorr = $(call ABL_PRE,)
 ABL_PRE_nocons = $(call ABL_PRE,)
 ABL_PRE_scaled = $(call ABL_PRE,)
 ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
-reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) results/ablations/curves.png
+reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) \
+	$(foreach a,$(ABL_GRASP_ROWS),results/ablations/$(a)_both.json) results/ablations/curves.png
 data/emb/%_16.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.emb_dims=16 \
 	--set train.steps=$(if $(filter mug,$*),1000,500)
 runs/abl_%_place/model.pt: data/ndf/mug_place.h5 data/ndf/mug_place_val.h5 data/emb/mug.pt data/emb/rack.pt
-	$(if $(filter emb16,$*),$(MAKE) data/emb/mug_16.pt data/emb/rack_16.pt)
+	$(if $(filter emb16%,$*),$(MAKE) data/emb/mug_16.pt data/emb/rack_16.pt)
 	taxpose train data/ndf/mug_place.h5 --val data/ndf/mug_place_val.h5 -o runs/abl_$*_place $(NDF_SET) \
 	--set train.steps=$(NDF_STEPS_mug_place) $(ABL_SET_$*) $(ABL_PRE_$*) $(call resume,runs/abl_$*_place)
-results/ablations/%.json: runs/abl_%_place/model.pt data/models/ndf_mug_grasp.pt
+# (the shipped grasp model is read, not a prerequisite: as one, make would retrain it wherever runs/mug_grasp is absent)
+results/ablations/%.json: runs/abl_%_place/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
 	--grasp-model data/models/ndf_mug_grasp.pt --place-model $< -o $@
+# the shipped models evaluated as the rows are, on the day's machine: the baseline of rows trained elsewhere
+# (session 22's 16-dim rows, fp32 on a machine without AMX), in its precision and in bf16
+results/ablations/full_here.json results/ablations/full_here_bf16.json: results/ablations/full_here%.json:
+	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
+	--grasp-model data/models/ndf_mug_grasp.pt --place-model data/models/ndf_mug_place.pt \
+	$(if $(filter _bf16,$*),--precision bf16) -o $@
+# The paper ablates both phases: a grasp row is a mug grasp run that differs from the shipped grasp model's
+# (runs/mug_grasp: the NDF recipe's 1500 steps, pretrained gripper and mug embeddings) only in its settings,
+# evaluated with the same row's place model (`<row>_both.json`: Grasp, Place and Overall all ablated).
+# ABL_GRASP_ROWS are the rows run so far; `make results/ablations/<row>_both.json` runs any other.
+ABL_GRASP_ROWS ?= emb16
+ABL_GRASP_PRE = --pretrained-action data/emb/gripper$(1).pt --pretrained-anchor data/emb/mug$(1).pt
+ABL_GRASP_PRE_emb16 = $(call ABL_GRASP_PRE,_16)
+runs/abl_emb16_grasp/model.pt: data/emb/gripper_16.pt data/emb/mug_16.pt
+runs/abl_%_grasp/model.pt: data/ndf/mug_grasp.h5 data/ndf/mug_grasp_val.h5
+	taxpose train data/ndf/mug_grasp.h5 --val data/ndf/mug_grasp_val.h5 -o runs/abl_$*_grasp $(NDF_SET) \
+	$(ABL_SET_$*) $(if $(ABL_GRASP_PRE_$*),$(ABL_GRASP_PRE_$*),$(call ABL_GRASP_PRE,)) \
+	$(call resume,runs/abl_$*_grasp)
+results/ablations/%_both.json: runs/abl_%_grasp/model.pt runs/abl_%_place/model.pt
+	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
+	--grasp-model $< --place-model runs/abl_$*_place/model.pt -o $@
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
 	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
 	-o $@ --json results/ablations/curves.json
