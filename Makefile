@@ -316,9 +316,9 @@ ABL_GRASP_ROWS ?= emb16
 ABL_GRASP_PRE = --pretrained-action data/emb/gripper$(1).pt --pretrained-anchor data/emb/mug$(1).pt
 ABL_GRASP_PRE_emb16 = $(call ABL_GRASP_PRE,_16)
 runs/abl_emb16_grasp/model.pt: data/emb/gripper_16.pt data/emb/mug_16.pt
-runs/abl_%_grasp/model.pt: data/ndf/mug_grasp.h5 data/ndf/mug_grasp_val.h5
+runs/abl_%_grasp/model.pt: data/ndf/mug_grasp.h5 data/ndf/mug_grasp_val.h5 data/emb/gripper.pt data/emb/mug.pt
 	taxpose train data/ndf/mug_grasp.h5 --val data/ndf/mug_grasp_val.h5 -o runs/abl_$*_grasp $(NDF_SET) \
-	$(ABL_SET_$*) $(if $(ABL_GRASP_PRE_$*),$(ABL_GRASP_PRE_$*),$(call ABL_GRASP_PRE,)) \
+	$(ABL_SET_$*) $(or $(ABL_GRASP_PRE_$*),$(call ABL_GRASP_PRE,)) \
 	$(call resume,runs/abl_$*_grasp)
 results/ablations/%_both.json: runs/abl_%_grasp/model.pt runs/abl_%_place/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
