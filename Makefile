@@ -294,8 +294,8 @@ reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) \
 data/emb/%_16.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.emb_dims=16 \
 	--set train.steps=$(if $(filter mug,$*),1000,500)
+runs/abl_emb16_place/model.pt runs/abl_emb16_s1_place/model.pt: data/emb/mug_16.pt data/emb/rack_16.pt
 runs/abl_%_place/model.pt: data/ndf/mug_place.h5 data/ndf/mug_place_val.h5 data/emb/mug.pt data/emb/rack.pt
-	$(if $(filter emb16%,$*),$(MAKE) data/emb/mug_16.pt data/emb/rack_16.pt)
 	taxpose train data/ndf/mug_place.h5 --val data/ndf/mug_place_val.h5 -o runs/abl_$*_place $(NDF_SET) \
 	--set train.steps=$(NDF_STEPS_mug_place) $(ABL_SET_$*) $(ABL_PRE_$*) $(call resume,runs/abl_$*_place)
 # (the shipped grasp model is read, not a prerequisite: as one, make would retrain it wherever runs/mug_grasp is absent)
