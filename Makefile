@@ -374,8 +374,15 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # Trajectory Flow one DAgger round further (the first policy rolled out from PN_DAGGER_DEMOS of the training
 # starts, evenly spread, PN_DAGGER_STATES visited states each labelled with the expert's step from there,
 # aggregated with the steps: the expert's plans are the round's cost), each stopped as above.
+# The expert plans in PN_EXPERT_SHARDS processes, contiguous blocks of the pairs merged in order (the same file
+# as one process's); each shard resumes on its own.
+PN_EXPERT_SHARDS ?= 2
+pn_expert_shards = $(shell seq 0 $$(($(PN_EXPERT_SHARDS) - 1)))
 data/partnet/%_steps.h5: data/partnet/%.h5
-	taxpose data trajectories $< -o $@
+	seq 0 $$(($(PN_EXPERT_SHARDS) - 1)) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
+	taxpose data trajectories $< -o $@.shard{}.h5 --shard {}/$(PN_EXPERT_SHARDS)'
+	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
+	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc $(PN_STEP_SELECT))
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5

@@ -229,6 +229,33 @@ def test_a_killed_trajectories_run_resumes_to_the_same_file(tmp_path, monkeypatc
         assert np.array_equal(a.action_points, b.action_points) and np.array_equal(a.transform, b.transform)
 
 
+def test_trajectories_shards_merged_in_order_are_the_unsharded_file(tmp_path):
+    """`data trajectories --shard I/N` plans a contiguous block of the demos: the N shards, merged in order, hold
+    the unsharded run's steps in its order, each naming its input demo."""
+    from taxpose_cli.cli import app
+
+    rng = np.random.default_rng(6)
+    write_dataset(tmp_path / "demos.h5", [_wall_demo(rng) for _ in range(3)], task="partnet.in", phase="train")
+    run = CliRunner()
+    args = ["data", "trajectories", str(tmp_path / "demos.h5"), "-o"]
+    assert run.invoke(app, [*args, str(tmp_path / "full.h5")]).exit_code == 0
+    for i in range(2):
+        r = run.invoke(app, [*args, str(tmp_path / f"s{i}.h5"), "--shard", f"{i}/2"])
+        assert r.exit_code == 0, r.output
+    assert {d.seed for d in Dataset(tmp_path / "s0.h5")} == {0}  # demos [0, 1) and [1, 3)
+    assert {d.seed for d in Dataset(tmp_path / "s1.h5")} == {1, 2}
+    r = run.invoke(app, ["data", "merge", str(tmp_path / "s0.h5"), str(tmp_path / "s1.h5"), "-o",
+                         str(tmp_path / "merged.h5")])
+    assert r.exit_code == 0, r.output
+    full, merged = list(Dataset(tmp_path / "full.h5")), list(Dataset(tmp_path / "merged.h5"))
+    assert len(merged) == len(full)
+    for a, b in zip(merged, full):
+        assert a.seed == b.seed and np.array_equal(a.action_points, b.action_points)
+        assert np.array_equal(a.transform, b.transform)
+    r = run.invoke(app, [*args, str(tmp_path / "bad.h5"), "--shard", "2/2"])
+    assert r.exit_code != 0 and "--shard" in r.output and not (tmp_path / "bad.h5").exists()
+
+
 def test_a_rollout_step_is_the_policy_on_the_moved_scene_subsampled_afresh(tmp_path):
     """A rollout draws the anchor's farthest-point subsets once and moves them with the scene's centre: each of
     its steps equals the network's step on that state's scene centred and subsampled from scratch."""

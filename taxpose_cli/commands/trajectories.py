@@ -64,6 +64,9 @@ def trajectories(
     max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
     voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
     seed: int = typer.Option(0, "--seed", help="Planner seed."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="I/N: plan only the I-th of N contiguous blocks of "
+                                                                "the demos; `taxpose data merge` of the N outputs "
+                                                                "in order is the unsharded file."),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
 ):
     """Expert trajectories (OMPL, as `taxpose plan`) from each demo's start to its goal, cut into steps: the
@@ -71,7 +74,7 @@ def trajectories(
 
     Example: taxpose data trajectories data/partnet/all.h5 -o data/partnet/all_steps.h5
     """
-    from taxpose_cli.dataset import Dataset
+    from taxpose_cli.dataset import Dataset, parse_shard
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import trajectory_demos
 
@@ -79,17 +82,28 @@ def trajectories(
     if out.exists():
         raise TaxposeError(out, "exists: remove it first")
     source = Dataset(data)
+    lo, hi = 0, len(source)
+    if shard is not None:  # contiguous blocks, so that the shards merged in order keep the demos' order
+        index, count = parse_shard(shard)
+        lo, hi = index * len(source) // count, (index + 1) * len(source) // count
     generator = {"expert": "ompl-se3", "source": str(data), "source_generator": source.info.generator,
-                 **{k: v for k, v in vars(s).items()}}
+                 **{k: v for k, v in vars(s).items()}, **({"shard": shard} if shard is not None else {})}
 
-    def job(i):
+    class _Block:  # the inputs of this shard
+        info = source.info
+
+        def __len__(self):
+            return hi - lo
+
+    def job(j):
+        i = lo + j
         demo = source[i]
         steps, how = trajectory_demos(demo, s)
         for d in steps:
             d.seed = i
         return steps, [how]
 
-    done = _write(out, source, generator, job, restart)
+    done = _write(out, _Block(), generator, job, restart)
     typer.echo(f"wrote {out}: {done['steps']} steps of {done['inputs']} demos (expert: {done['how']})", err=True)
 
 
