@@ -388,8 +388,10 @@ runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_ste
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow $(PN_STEP_SELECT))
 # a step policy's validations are ranked by its steps' translation error: a step turns at most 10 deg, and a
-# degree of error about the centroid moves the points millimetres where the translation's error is centimetres
-PN_STEP_SELECT = --select val_trans_err_m
+# degree of error about the centroid moves the points millimetres where the translation's error is centimetres;
+# on a fixed 256 of the ~4900 validation steps (on PN_SET's 16 the mean moved by +-0.5 cm from one validation
+# to the next, as much as 1000 steps of training gained, and patience stopped on that noise)
+PN_STEP_SELECT = --select val_trans_err_m --set train.val_samples=256
 PN_DAGGER_DEMOS ?= 100
 PN_DAGGER_STATES ?= 8
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
