@@ -374,8 +374,8 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # Trajectory Flow one DAgger round further (the first policy rolled out from PN_DAGGER_DEMOS of the training
 # starts, evenly spread, PN_DAGGER_STATES visited states each labelled with the expert's step from there,
 # aggregated with the steps: the expert's plans are the round's cost), each stopped as above.
-# The expert plans in PN_EXPERT_SHARDS processes, contiguous blocks of the pairs merged in order (the same file
-# as one process's); each shard resumes on its own.
+# The expert plans in PN_EXPERT_SHARDS processes, contiguous blocks of the pairs merged in order (the same steps
+# in the same order as one process's); each shard resumes on its own.
 PN_EXPERT_SHARDS ?= 2
 pn_expert_shards = $(shell seq 0 $$(($(PN_EXPERT_SHARDS) - 1)))
 data/partnet/%_steps.h5: data/partnet/%.h5

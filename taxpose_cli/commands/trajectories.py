@@ -66,7 +66,7 @@ def trajectories(
     seed: int = typer.Option(0, "--seed", help="Planner seed."),
     shard: Optional[str] = typer.Option(None, "--shard", help="I/N: plan only the I-th of N contiguous blocks of "
                                                                 "the demos; `taxpose data merge` of the N outputs "
-                                                                "in order is the unsharded file."),
+                                                                "in order hold the unsharded run's steps."),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
 ):
     """Expert trajectories (OMPL, as `taxpose plan`) from each demo's start to its goal, cut into steps: the
