@@ -22,15 +22,15 @@ def _settings(step_m, step_deg, max_checks, voxel, seed):
     return ExpertSettings(step_m=step_m, step_deg=step_deg, max_checks=max_checks, voxel=voxel, seed=seed)
 
 
-def _write(out: Path, source, generator: dict, jobs, restart: bool) -> dict:
-    """Run ``jobs`` (input index -> (step demos, hows)) into ``out`` with resume; returns the hows' counts."""
+def _write(out: Path, info, total: int, generator: dict, jobs, restart: bool) -> dict:
+    """Run ``jobs`` (input index 0 .. total - 1 -> (step demos, hows)) into ``out``, a dataset of the task that
+    ``info`` names, with resume; returns the hows' counts."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from taxpose_cli.dataset import DatasetWriter, partial_path
     from taxpose_cli.errors import atomic_write
 
-    info = source.info
     progress_file = Path(str(partial_path(out)) + ".progress.json")
     writer = DatasetWriter(out, task=info.task, phase=info.phase, generator=generator, seed=info.seed,
                            goal_names=info.goal_names, resume=not restart)
@@ -40,8 +40,8 @@ def _write(out: Path, source, generator: dict, jobs, restart: bool) -> dict:
     skip = len(writer) - done["steps"]  # steps of the input cut short that are on disk already
     bar = Progress(TextColumn("[bold]expert"), BarColumn(), MofNCompleteColumn(), console=Console(stderr=True))
     with writer, bar:
-        task = bar.add_task("demos", total=len(source), completed=done["inputs"])
-        for i in range(done["inputs"], len(source)):
+        task = bar.add_task("demos", total=total, completed=done["inputs"])
+        for i in range(done["inputs"], total):
             demos, hows = jobs(i)
             for d in demos[skip:]:
                 writer.append(d)
@@ -89,12 +89,6 @@ def trajectories(
     generator = {"expert": "ompl-se3", "source": str(data), "source_generator": source.info.generator,
                  **{k: v for k, v in vars(s).items()}, **({"shard": shard} if shard is not None else {})}
 
-    class _Block:  # the inputs of this shard
-        info = source.info
-
-        def __len__(self):
-            return hi - lo
-
     def job(j):
         i = lo + j
         demo = source[i]
@@ -103,7 +97,7 @@ def trajectories(
             d.seed = i
         return steps, [how]
 
-    done = _write(out, _Block(), generator, job, restart)
+    done = _write(out, source.info, hi - lo, generator, job, restart)
     typer.echo(f"wrote {out}: {done['steps']} steps of {done['inputs']} demos (expert: {done['how']})", err=True)
 
 
@@ -173,11 +167,6 @@ def dagger(
             d.seed = k
         return demos, hows
 
-    class _Both:  # the inputs of the job: earlier steps, then the rollouts' demos
-        info = source.info
-
-        def __len__(self):
-            return n_before + len(starts)
-
-    done = _write(out, _Both(), generator, job, restart)
+    # the job's inputs: the earlier steps, then the rollouts' demos
+    done = _write(out, source.info, n_before + len(starts), generator, job, restart)
     typer.echo(f"wrote {out}: {done['steps']} step demos ({n_before} aggregated; expert: {done['how']})", err=True)
