@@ -379,7 +379,7 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 PN_EXPERT_SHARDS ?= 2
 pn_expert_shards = $(shell seq 0 $$(($(PN_EXPERT_SHARDS) - 1)))
 data/partnet/%_steps.h5: data/partnet/%.h5
-	seq 0 $$(($(PN_EXPERT_SHARDS) - 1)) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
+	printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
 	taxpose data trajectories $< -o $@.shard{}.h5 --shard {}/$(PN_EXPERT_SHARDS)'
 	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
