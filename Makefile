@@ -394,9 +394,14 @@ runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val
 PN_STEP_SELECT = --select val_trans_err_m --set train.val_samples=256
 PN_DAGGER_DEMOS ?= 100
 PN_DAGGER_STATES ?= 8
+# the round rolls out in PN_EXPERT_SHARDS processes too (contiguous blocks of the starts, the first after the
+# steps; merged in order, the unsharded aggregate)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
-	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@ \
-	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES)
+	printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
+	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@.shard{}.h5 \
+	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --shard {}/$(PN_EXPERT_SHARDS)'
+	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
+	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5

@@ -174,6 +174,48 @@ def test_dagger_relabels_the_states_a_policy_visits(tmp_path):
     assert r.exit_code != 0 and "exists" in r.output
 
 
+def test_dagger_shards_merged_in_order_are_the_unsharded_round(tmp_path):
+    """`data dagger --shard I/N` rolls out a contiguous block of the starts, the first shard after the earlier
+    steps: the shards merged in order are the unsharded round's aggregate, step for step."""
+    from taxpose_cli.cli import app
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.model import build_network
+
+    rng = np.random.default_rng(7)
+    write_dataset(tmp_path / "demos.h5", [_wall_demo(rng) for _ in range(3)], task="partnet.in", phase="train")
+    run = CliRunner()
+    r = run.invoke(app, ["data", "trajectories", str(tmp_path / "demos.h5"), "-o", str(tmp_path / "steps.h5")])
+    assert r.exit_code == 0, r.output
+    n_steps = len(Dataset(tmp_path / "steps.h5"))
+    overrides = {"model.method": "e2e", "policy.max_steps": 5, "policy.label": "e2e-dagger",
+                 "sample.num_points": 96, "sample.action_points": 96, "sample.anchor_points": 256,
+                 **dict(kv.split("=") for kv in TINY_PN)}
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(1)
+    save_checkpoint(tmp_path / "policy.pt", {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
+                                             "model": build_network(cfg).state_dict(), "step": 0})
+    args = ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"), "--steps",
+            str(tmp_path / "steps.h5"), "--device", "cpu", "-o"]
+    assert run.invoke(app, [*args, str(tmp_path / "full.h5")]).exit_code == 0
+    for i in range(2):
+        r = run.invoke(app, [*args, str(tmp_path / f"s{i}.h5"), "--shard", f"{i}/2"])
+        assert r.exit_code == 0, r.output
+    s0, s1 = list(Dataset(tmp_path / "s0.h5")), list(Dataset(tmp_path / "s1.h5"))
+    assert len(s0) > n_steps and {d.seed for d in s0[n_steps:]} == {0}  # the steps, then start 0's states
+    assert {d.seed for d in s1} == {1, 2}  # starts [1, 3), no earlier steps
+    r = run.invoke(app, ["data", "merge", str(tmp_path / "s0.h5"), str(tmp_path / "s1.h5"), "-o",
+                         str(tmp_path / "merged.h5")])
+    assert r.exit_code == 0, r.output
+    full, merged = list(Dataset(tmp_path / "full.h5")), list(Dataset(tmp_path / "merged.h5"))
+    assert len(merged) == len(full) > n_steps
+    for a, b in zip(merged, full):
+        assert a.seed == b.seed and np.array_equal(a.action_points, b.action_points)
+        assert np.array_equal(a.transform, b.transform)
+    r = run.invoke(app, [*args, str(tmp_path / "bad.h5"), "--shard", "1/1"])
+    assert r.exit_code != 0 and "--shard" in r.output and not (tmp_path / "bad.h5").exists()
+
+
 def test_a_goal_resting_on_a_surface_is_reached_from_straight_above():
     from taxpose_cli.imitation import Expert
 

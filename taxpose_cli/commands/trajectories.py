@@ -116,6 +116,10 @@ def dagger(
     voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
     seed: int = typer.Option(0, "--seed", help="Planner and downsampling seed."),
     device: str = typer.Option("auto", "--device", help="Where the policy runs: auto, cpu or cuda."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="I/N: roll out only the I-th of N contiguous blocks "
+                                                                "of the starts (shard 0 also copies --steps); "
+                                                                "`taxpose data merge` of the N outputs in order "
+                                                                "holds the unsharded run's steps."),
     restart: bool = typer.Option(False, "--restart", help="Start over instead of resuming OUT.partial."),
 ):
     """One DAgger round: roll the policy out from each demo's start, label the states it visits with the
@@ -125,7 +129,7 @@ def dagger(
     """
     import numpy as np
 
-    from taxpose_cli.dataset import Dataset
+    from taxpose_cli.dataset import Dataset, parse_shard
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import relabel
     from taxpose_cli.inference import Predictor
@@ -141,16 +145,21 @@ def dagger(
     starts = list(range(len(source)))
     if 0 < demos < len(source):
         starts = sorted({int(round(x)) for x in np.linspace(0, len(source) - 1, demos)})
+    first, round_demos = True, len(starts)
+    if shard is not None:  # contiguous blocks of the starts, the earlier steps in the first: merged in order,
+        index, count = parse_shard(shard)  # the shards are the unsharded aggregate (rollouts are seeded per start)
+        starts, first = starts[index * len(starts) // count:(index + 1) * len(starts) // count], index == 0
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
-    earlier = Dataset(steps) if steps is not None else None
+    earlier = Dataset(steps) if steps is not None else None  # checked in every shard, copied in the first
     if earlier is not None and earlier.info.task != source.info.task:
         raise TaxposeError(steps, f"is of task {earlier.info.task}, not {source.info.task}")
     generator = {"expert": "ompl-se3", "dagger_policy": str(model), "source": str(data),
-                 "aggregated": str(steps) if steps else None, "states": states, "demos": len(starts), **vars(s)}
+                 "aggregated": str(steps) if steps else None, "states": states, "demos": round_demos, **vars(s),
+                 **({"shard": shard} if shard is not None else {})}
     names = source.info.goal_names
-    n_before = len(earlier) if earlier is not None else 0
+    n_before = len(earlier) if earlier is not None and first else 0
 
     def job(i):
         if i < n_before:  # the aggregate's earlier step demos first, one "input" each
