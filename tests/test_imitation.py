@@ -135,13 +135,25 @@ def test_overfit_a_step_policy_and_roll_it_out_to_the_goal(tmp_path):
     assert res["results"][0]["trans_err_m"] < 0.03  # 22 cm travelled in ~5 steps, ending within 3 cm
 
 
+def _untrained_step_policy(path, seed):
+    """A tiny E2E step policy, untrained (its first step is the identity), saved as `taxpose train` would."""
+    from taxpose_cli.checkpoint import save_checkpoint
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_cli.model import build_network
+
+    overrides = {"model.method": "e2e", "policy.max_steps": 5, "policy.label": "e2e-dagger",
+                 "sample.num_points": 96, "sample.action_points": 96, "sample.anchor_points": 256,
+                 **dict(kv.split("=") for kv in TINY_PN)}
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(seed)
+    save_checkpoint(path, {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
+                           "model": build_network(cfg).state_dict(), "step": 0})
+
+
 def test_dagger_relabels_the_states_a_policy_visits(tmp_path):
     """An untrained step policy stops at once (its first step is the identity): DAgger labels its start with
     the expert's first step, the same one `data trajectories` gives; --steps aggregates the earlier data."""
     from taxpose_cli.cli import app
-    from taxpose_cli.checkpoint import save_checkpoint
-    from taxpose_cli.config import Config, apply_overrides
-    from taxpose_cli.model import build_network
 
     rng = np.random.default_rng(3)
     demo = _wall_demo(rng)
@@ -151,13 +163,7 @@ def test_dagger_relabels_the_states_a_policy_visits(tmp_path):
     assert r.exit_code == 0, r.output
     steps = list(Dataset(tmp_path / "steps.h5"))
     assert len(steps) >= 8 and all(d.seed == 0 for d in steps)
-    overrides = {"model.method": "e2e", "policy.max_steps": 5, "policy.label": "e2e-dagger",
-                 "sample.num_points": 96, "sample.action_points": 96, "sample.anchor_points": 256,
-                 **dict(kv.split("=") for kv in TINY_PN)}
-    cfg = apply_overrides(Config(), overrides)
-    torch.manual_seed(0)
-    save_checkpoint(tmp_path / "policy.pt", {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
-                                             "model": build_network(cfg).state_dict(), "step": 0})
+    _untrained_step_policy(tmp_path / "policy.pt", seed=0)
     r = run.invoke(app, ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"),
                          "--steps", str(tmp_path / "steps.h5"), "-o", str(tmp_path / "agg.h5"), "--device", "cpu"])
     assert r.exit_code == 0, r.output
@@ -178,9 +184,6 @@ def test_dagger_shards_merged_in_order_are_the_unsharded_round(tmp_path):
     """`data dagger --shard I/N` rolls out a contiguous block of the starts, the first shard after the earlier
     steps: the shards merged in order are the unsharded round's aggregate, step for step."""
     from taxpose_cli.cli import app
-    from taxpose_cli.checkpoint import save_checkpoint
-    from taxpose_cli.config import Config, apply_overrides
-    from taxpose_cli.model import build_network
 
     rng = np.random.default_rng(7)
     write_dataset(tmp_path / "demos.h5", [_wall_demo(rng) for _ in range(3)], task="partnet.in", phase="train")
@@ -188,13 +191,7 @@ def test_dagger_shards_merged_in_order_are_the_unsharded_round(tmp_path):
     r = run.invoke(app, ["data", "trajectories", str(tmp_path / "demos.h5"), "-o", str(tmp_path / "steps.h5")])
     assert r.exit_code == 0, r.output
     n_steps = len(Dataset(tmp_path / "steps.h5"))
-    overrides = {"model.method": "e2e", "policy.max_steps": 5, "policy.label": "e2e-dagger",
-                 "sample.num_points": 96, "sample.action_points": 96, "sample.anchor_points": 256,
-                 **dict(kv.split("=") for kv in TINY_PN)}
-    cfg = apply_overrides(Config(), overrides)
-    torch.manual_seed(1)
-    save_checkpoint(tmp_path / "policy.pt", {"task": "partnet.in", "goal_names": [], "config": cfg.to_dict(),
-                                             "model": build_network(cfg).state_dict(), "step": 0})
+    _untrained_step_policy(tmp_path / "policy.pt", seed=1)
     args = ["data", "dagger", str(tmp_path / "demos.h5"), "-m", str(tmp_path / "policy.pt"), "--steps",
             str(tmp_path / "steps.h5"), "--device", "cpu", "-o"]
     assert run.invoke(app, [*args, str(tmp_path / "full.h5")]).exit_code == 0
