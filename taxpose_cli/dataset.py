@@ -53,7 +53,7 @@ from taxpose_cli.dataset_schema import (DEMO_ATTRS, PER_POINT, SCHEMA_VERSION, D
 from taxpose_cli.errors import TaxposeError, atomic_write
 
 __all__ = ["SCHEMA_VERSION", "Demo", "DatasetInfo", "Dataset", "DatasetWriter", "write_dataset", "summarize",
-           "partial_path", "parse_shard", "check_demo"]
+           "partial_path", "parse_shard", "shard_block", "check_demo"]
 
 _COMPRESS = dict(compression="gzip", compression_opts=4, shuffle=True, chunks=True)
 _INCOMPLETE = ".incomplete"  # a demo being written; dropped when a partial file is resumed
@@ -68,6 +68,13 @@ def parse_shard(text: str) -> tuple[int, int]:
     if not (n >= 1 and 0 <= i < n):
         raise TaxposeError("--shard", f"{text!r}: need 0 <= I < N")
     return i, n
+
+
+def shard_block(shard: str, n: int) -> range:
+    """The ``--shard I/N`` of ``n`` items as the I-th of N contiguous blocks (the planners' shards: merged in order,
+    the blocks keep the items' order)."""
+    i, count = parse_shard(shard)
+    return range(i * n // count, (i + 1) * n // count)
 
 
 def partial_path(path: str | os.PathLike) -> Path:

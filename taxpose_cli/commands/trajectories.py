@@ -74,7 +74,7 @@ def trajectories(
 
     Example: taxpose data trajectories data/partnet/all.h5 -o data/partnet/all_steps.h5
     """
-    from taxpose_cli.dataset import Dataset, parse_shard
+    from taxpose_cli.dataset import Dataset, shard_block
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import trajectory_demos
 
@@ -82,22 +82,19 @@ def trajectories(
     if out.exists():
         raise TaxposeError(out, "exists: remove it first")
     source = Dataset(data)
-    lo, hi = 0, len(source)
-    if shard is not None:  # contiguous blocks, so that the shards merged in order keep the demos' order
-        index, count = parse_shard(shard)
-        lo, hi = index * len(source) // count, (index + 1) * len(source) // count
+    block = shard_block(shard, len(source)) if shard is not None else range(len(source))
     generator = {"expert": "ompl-se3", "source": str(data), "source_generator": source.info.generator,
                  **{k: v for k, v in vars(s).items()}, **({"shard": shard} if shard is not None else {})}
 
     def job(j):
-        i = lo + j
+        i = block[j]
         demo = source[i]
         steps, how = trajectory_demos(demo, s)
         for d in steps:
             d.seed = i
         return steps, [how]
 
-    done = _write(out, source.info, hi - lo, generator, job, restart)
+    done = _write(out, source.info, len(block), generator, job, restart)
     typer.echo(f"wrote {out}: {done['steps']} steps of {done['inputs']} demos (expert: {done['how']})", err=True)
 
 
@@ -129,7 +126,7 @@ def dagger(
     """
     import numpy as np
 
-    from taxpose_cli.dataset import Dataset, parse_shard
+    from taxpose_cli.dataset import Dataset, shard_block
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import relabel
     from taxpose_cli.inference import Predictor
@@ -146,9 +143,9 @@ def dagger(
     if 0 < demos < len(source):
         starts = sorted({int(round(x)) for x in np.linspace(0, len(source) - 1, demos)})
     first, round_demos = True, len(starts)
-    if shard is not None:  # contiguous blocks of the starts, the earlier steps in the first: merged in order,
-        index, count = parse_shard(shard)  # the shards are the unsharded aggregate (rollouts are seeded per start)
-        starts, first = starts[index * len(starts) // count:(index + 1) * len(starts) // count], index == 0
+    if shard is not None:  # blocks of the starts, the earlier steps in the first: merged in order, the shards are
+        block = shard_block(shard, len(starts))  # the unsharded aggregate (rollouts are seeded per start)
+        starts, first = starts[block.start:block.stop], block.start == 0
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
