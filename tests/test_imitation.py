@@ -209,6 +209,13 @@ def test_dagger_shards_merged_in_order_are_the_unsharded_round(tmp_path):
     for a, b in zip(merged, full):
         assert a.seed == b.seed and np.array_equal(a.action_points, b.action_points)
         assert np.array_equal(a.transform, b.transform)
+    # fewer starts than shards: shard 0's block is empty, and only it still copies the earlier steps
+    assert run.invoke(app, [*args, str(tmp_path / "one.h5"), "--demos", "1"]).exit_code == 0
+    for i in range(2):
+        r = run.invoke(app, [*args, str(tmp_path / f"one{i}.h5"), "--demos", "1", "--shard", f"{i}/2"])
+        assert r.exit_code == 0, r.output
+    assert len(Dataset(tmp_path / "one0.h5")) == n_steps
+    assert len(Dataset(tmp_path / "one0.h5")) + len(Dataset(tmp_path / "one1.h5")) == len(Dataset(tmp_path / "one.h5"))
     r = run.invoke(app, [*args, str(tmp_path / "bad.h5"), "--shard", "1/1"])
     assert r.exit_code != 0 and "--shard" in r.output and not (tmp_path / "bad.h5").exists()
 

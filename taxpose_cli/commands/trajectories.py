@@ -126,7 +126,7 @@ def dagger(
     """
     import numpy as np
 
-    from taxpose_cli.dataset import Dataset, shard_block
+    from taxpose_cli.dataset import Dataset, parse_shard, shard_block
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import relabel
     from taxpose_cli.inference import Predictor
@@ -145,7 +145,7 @@ def dagger(
     first, round_demos = True, len(starts)
     if shard is not None:  # blocks of the starts, the earlier steps in the first: merged in order, the shards are
         block = shard_block(shard, len(starts))  # the unsharded aggregate (rollouts are seeded per start)
-        starts, first = starts[block.start:block.stop], block.start == 0
+        starts, first = [starts[j] for j in block], parse_shard(shard)[0] == 0  # not block.start: empty blocks
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
