@@ -263,7 +263,8 @@ def _read_demos(group: Any, n_goals: int, allow_empty: bool = False) -> list[Dem
     return demos
 
 
-def _load(path: Path) -> tuple[DatasetInfo, list[Demo]]:
+def _open(path: Path, read: Any) -> Any:
+    """read(f) on the HDF5 file at path, its problems raised as one-line errors naming the file."""
     if not path.exists():
         raise TaxposeError(path, "no such file")
     if path.is_dir():
@@ -272,13 +273,33 @@ def _load(path: Path) -> tuple[DatasetInfo, list[Demo]]:
         raise TaxposeError(path, "not an HDF5 file")
     try:
         with h5py.File(path, "r") as f:
-            attrs = parse_file_attrs(f.attrs)
-            demos = _read_demos(f.get("demos"), len(attrs["goal_names"]))
+            return read(f)
     except Invalid as err:
         raise TaxposeError(path, str(err)) from None
     except OSError as err:
         raise TaxposeError(path, f"cannot read the HDF5 file ({err})") from None
-    return DatasetInfo(**attrs, n_demos=len(demos)), demos
+
+
+def _load(path: Path) -> tuple[DatasetInfo, list[Demo]]:
+    def read(f: h5py.File) -> tuple[DatasetInfo, list[Demo]]:
+        attrs = parse_file_attrs(f.attrs)
+        demos = _read_demos(f.get("demos"), len(attrs["goal_names"]))
+        return DatasetInfo(**attrs, n_demos=len(demos)), demos
+
+    return _open(path, read)
+
+
+def read_info(path: str | os.PathLike) -> DatasetInfo:
+    """A dataset file's validated attributes and its demo count, without reading (or checking) the demos:
+    for a job that needs only the task, e.g. a DAgger shard that does not copy the earlier steps."""
+    def read(f: h5py.File) -> DatasetInfo:
+        attrs = parse_file_attrs(f.attrs)
+        group = f.get("demos")
+        if not isinstance(group, h5py.Group):
+            raise Invalid("missing group '/demos'")
+        return DatasetInfo(**attrs, n_demos=len(group))
+
+    return _open(Path(path), read)
 
 
 class Dataset:

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from taxpose_cli.commands.data import app as data_app
 from taxpose_cli.dataset import (
-    Dataset, DatasetWriter, Demo, partial_path, summarize, write_dataset,
+    Dataset, DatasetWriter, Demo, partial_path, read_info, summarize, write_dataset,
 )
 from taxpose_cli.errors import TaxposeError
 
@@ -196,6 +196,23 @@ def test_missing_and_non_hdf5(tmp_path: Path):
     with pytest.raises(TaxposeError) as err:
         Dataset(tmp_path / "text.h5")
     assert str(err.value) == f"{tmp_path / 'text.h5'}: not an HDF5 file"
+
+
+def test_read_info_is_the_loaded_info_without_the_demos(good: Path, tmp_path: Path):
+    assert read_info(good) == Dataset(good).info
+    with h5py.File(good, "a") as f:  # a demo read_info does not look at: only Dataset refuses it
+        del f["demos/000003/anchor_points"]
+    assert read_info(good).n_demos == 5
+    with pytest.raises(TaxposeError):
+        Dataset(good)
+    with h5py.File(good, "a") as f:
+        del f.attrs["task"]
+    with pytest.raises(TaxposeError) as err:
+        read_info(good)
+    assert str(err.value).startswith(f"{good}: ")
+    with pytest.raises(TaxposeError) as err:
+        read_info(tmp_path / "nope.h5")
+    assert str(err.value) == f"{tmp_path / 'nope.h5'}: no such file"
 
 
 # --- incremental writer ------------------------------------------------------------------

@@ -218,6 +218,12 @@ def test_dagger_shards_merged_in_order_are_the_unsharded_round(tmp_path):
     assert len(Dataset(tmp_path / "one0.h5")) + len(Dataset(tmp_path / "one1.h5")) == len(Dataset(tmp_path / "one.h5"))
     r = run.invoke(app, [*args, str(tmp_path / "bad.h5"), "--shard", "1/1"])
     assert r.exit_code != 0 and "--shard" in r.output and not (tmp_path / "bad.h5").exists()
+    # a shard that does not copy the earlier steps still refuses steps of another task
+    write_dataset(tmp_path / "other.h5", list(Dataset(tmp_path / "steps.h5"))[:2], task="partnet.on", phase="train")
+    r = run.invoke(app, [*args[:-4], str(tmp_path / "other.h5"), "--device", "cpu", "-o", str(tmp_path / "bad.h5"),
+                         "--shard", "1/2"])
+    assert r.exit_code != 0 and "is of task partnet.on, not partnet.in" in r.output
+    assert not (tmp_path / "bad.h5").exists()
 
 
 def test_a_goal_resting_on_a_surface_is_reached_from_straight_above():

@@ -126,7 +126,7 @@ def dagger(
     """
     import numpy as np
 
-    from taxpose_cli.dataset import Dataset, parse_shard, shard_block
+    from taxpose_cli.dataset import Dataset, parse_shard, read_info, shard_block
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import relabel
     from taxpose_cli.inference import Predictor
@@ -149,14 +149,18 @@ def dagger(
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
-    earlier = Dataset(steps) if steps is not None else None  # checked in every shard, copied in the first
-    if earlier is not None and earlier.info.task != source.info.task:
-        raise TaxposeError(steps, f"is of task {earlier.info.task}, not {source.info.task}")
+    earlier = None  # loaded only where it is copied (the first shard); every shard checks its task
+    if steps is not None:
+        if first:
+            earlier = Dataset(steps)
+        earlier_info = earlier.info if first else read_info(steps)
+        if earlier_info.task != source.info.task:
+            raise TaxposeError(steps, f"is of task {earlier_info.task}, not {source.info.task}")
     generator = {"expert": "ompl-se3", "dagger_policy": str(model), "source": str(data),
                  "aggregated": str(steps) if steps else None, "states": states, "demos": round_demos, **vars(s),
                  **({"shard": shard} if shard is not None else {})}
     names = source.info.goal_names
-    n_before = len(earlier) if earlier is not None and first else 0
+    n_before = len(earlier) if earlier is not None else 0
 
     def job(i):
         if i < n_before:  # the aggregate's earlier step demos first, one "input" each
