@@ -201,3 +201,50 @@ def test_not_moving_scores_each_start_by_its_distance_from_the_goal_in_table_9s_
     assert r["per_goal"][GOALS[0]]["trans_err_m"] == pytest.approx(in_goal)
     assert r["average"]["trans_err_m"] == pytest.approx((in_goal + lengths[1] + lengths[3]) / 3)
     assert r["average"]["rot_err_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_expert_turns_sum_a_paths_steps_against_its_net_turn(tmp_path):
+    """The reference's expert figures: a path that turns +20 deg then -20 deg about z turns 40 deg in all and
+    none net; a path of one 30 deg step turns 30 both ways; steps are grouped into paths by their seed."""
+    from taxpose_partnet.reference import expert_turns
+
+    def rot_z(deg):
+        T = np.eye(4)
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        T[:2, :2] = [[c, -s], [s, c]]
+        return T
+
+    rng = np.random.default_rng(0)
+    pts = lambda n: rng.normal(size=(n, 3)).astype(np.float32)  # noqa: E731
+    demos = [Demo(pts(20), pts(40), "a", "microwave/0", 1.0, 1.0, goal=-1, seed=seed, transform=rot_z(deg))
+             for seed, deg in [(0, 20.0), (0, -20.0), (0, 0.0), (1, 30.0)]]
+    write_dataset(tmp_path / "steps.h5", demos, task="partnet.in", phase="train")
+    r = expert_turns(tmp_path / "steps.h5")
+    assert r["steps"] == 4 and r["paths"] == 2
+    assert r["path_turn_deg"]["mean"] == pytest.approx((40.0 + 30.0) / 2)
+    assert r["path_net_turn_deg"]["mean"] == pytest.approx((0.0 + 30.0) / 2, abs=1e-4)
+    assert r["turn_deg_per_step"]["mean"] == pytest.approx(70.0 / 4)
+
+
+def test_the_identity_step_is_off_by_each_steps_own_turn(tmp_path):
+    """The reference's never-moving step policy, scored on a run's validation samples (the step runs' sampling:
+    no augmenting rotations): every step turns 20 deg, so the identity is 20 deg off on each sample, wherever
+    the sampler centres the scene."""
+    from taxpose_cli.config import Config, apply_overrides
+    from taxpose_partnet.reference import identity_step
+
+    T = np.eye(4)
+    c, s = math.cos(math.radians(20.0)), math.sin(math.radians(20.0))
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [0.03, 0.0, 0.04]
+    rng = np.random.default_rng(1)
+    demos = [Demo(rng.normal(size=(80, 3)).astype(np.float32), rng.normal(size=(200, 3)).astype(np.float32), "a",
+                  "microwave/0", 1.0, 1.0, goal=-1, seed=i, transform=T) for i in range(3)]
+    cfg = apply_overrides(Config(), {"model.method": "e2e", "policy.max_steps": 4, "sample.num_points": 64,
+                                     "sample.action_points": 64, "sample.anchor_points": 128,
+                                     "sample.action_rotation": "none", "sample.anchor_rotation": "none",
+                                     "train.val_samples": 6, "train.batch_size": 4})
+    r = identity_step(demos, cfg)
+    assert r["samples"] == 6
+    assert r["rot_err_deg"] == pytest.approx(20.0, abs=1e-3)
+    assert r["trans_err_m"] > 0.0
