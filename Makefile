@@ -396,19 +396,30 @@ PN_DAGGER_DEMOS ?= 100
 PN_DAGGER_STATES ?= 8
 # the round rolls out in PN_EXPERT_SHARDS processes too (contiguous blocks of the starts, the first after the
 # steps; merged in order, the unsharded aggregate)
-data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
-	printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
-	taxpose data dagger data/partnet/all.h5 -m $< --steps data/partnet/all_steps.h5 -o $@.shard{}.h5 \
-	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --shard {}/$(PN_EXPERT_SHARDS)'
-	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
+# pn_dagger: the round of policy $(1) aggregated with the earlier steps $(2), written to $@
+pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
+	taxpose data dagger data/partnet/all.h5 -m $(1) --steps $(2) -o $@.shard{}.h5 \
+	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --shard {}/$(PN_EXPERT_SHARDS)' && \
+	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@ && \
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
+data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
+	$(call pn_dagger,$<,data/partnet/all_steps.h5)
+# a second E2E DAgger round (not a Table 9 row: does another round help?): E2E DAgger rolled out, its states
+# relabelled and aggregated with the first round's aggregate, and a policy trained anew on that
+data/partnet/dagger2_e2e_dagger.h5: runs/partnet_e2e_dagger/model.pt data/partnet/dagger_e2e_bc.h5
+	$(call pn_dagger,$<,data/partnet/dagger_e2e_bc.h5)
+runs/partnet_e2e_dagger2/model.pt: data/partnet/dagger2_e2e_dagger.h5 data/partnet/all_val_steps.h5
+	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger2,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow $(PN_STEP_SELECT))
-# beside Table 9: the not-moving errors and the step policies' rollout lengths on every 28th test pair
-results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt) data/partnet/all_test.h5
-	$(PYTHON) -m taxpose_partnet.reference $@ data/partnet/all_test.h5 $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt)
+# beside Table 9: the not-moving errors, the step policies' rollout lengths and turns on every 28th test pair,
+# and the expert's turns on the validation steps
+results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt) data/partnet/all_test.h5 \
+		data/partnet/all_val_steps.h5
+	$(PYTHON) -m taxpose_partnet.reference $@ data/partnet/all_test.h5 --steps data/partnet/all_val_steps.h5 \
+	$(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt)
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 data/models/partnet_gc.pt: runs/partnet_gc/model.pt
