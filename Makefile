@@ -422,6 +422,10 @@ results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/mo
 	$(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt)
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
+# the same on the 100 validation pairs (seen instances, seed 2): for choosing between runs, e.g. whether a second
+# DAgger round is better than the first, without looking at the test pairs
+results/val/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_val.h5
+	taxpose eval partnet -m $< --data data/partnet/all_val.h5 --seed 0 -o $@
 data/models/partnet_gc.pt: runs/partnet_gc/model.pt
 	taxpose export $< -o $@ --weights int8
 PN_EVAL = --data data/partnet/all_test.h5 --seed 0
