@@ -377,10 +377,12 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # The expert plans in PN_EXPERT_SHARDS processes, contiguous blocks of the pairs merged in order (the same steps
 # in the same order as one process's); each shard resumes on its own.
 PN_EXPERT_SHARDS ?= 2
+# how the expert's paths turn (`--turn`): planned (the planner's own turns, as the rows were made) or even
+PN_EXPERT_TURN ?= planned
 pn_expert_shards = $(shell seq 0 $$(($(PN_EXPERT_SHARDS) - 1)))
 data/partnet/%_steps.h5: data/partnet/%.h5
 	printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
-	taxpose data trajectories $< -o $@.shard{}.h5 --shard {}/$(PN_EXPERT_SHARDS)'
+	taxpose data trajectories $< -o $@.shard{}.h5 --turn $(PN_EXPERT_TURN) --shard {}/$(PN_EXPERT_SHARDS)'
 	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
@@ -399,7 +401,7 @@ PN_DAGGER_STATES ?= 8
 # pn_dagger: the round of policy $(1) aggregated with the earlier steps $(2), written to $@
 pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
 	taxpose data dagger data/partnet/all.h5 -m $(1) --steps $(2) -o $@.shard{}.h5 \
-	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --shard {}/$(PN_EXPERT_SHARDS)' && \
+	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --turn $(PN_EXPERT_TURN) --shard {}/$(PN_EXPERT_SHARDS)' && \
 	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@ && \
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5

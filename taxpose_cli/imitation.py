@@ -33,10 +33,16 @@ class ExpertSettings:
     max_checks: int = 20_000  # the planner's search budget (collision checks), per plan
     voxel: float = 0.02  # reconstruction grid of the clouds (m)
     seed: int = 0
+    # "planned": the turns of the planner's path as they are (a sampling planner's path wanders in rotation:
+    # on the PartNet validation pairs it turns 64 deg in all for 11 deg from start to goal); "even": the path's
+    # turn from start to goal spread over its travel (Expert.even_turn), where that stays collision-free
+    turn: str = "planned"
 
     def __post_init__(self):
         from taxpose_cli.errors import TaxposeError
 
+        if self.turn not in ("planned", "even"):
+            raise TaxposeError("--turn", f"{self.turn!r}; expected planned or even")
         for name in ("step_m", "step_deg", "voxel"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise TaxposeError(f"--{name.replace('_', '-')}", f"{getattr(self, name)}; expected > 0")
@@ -53,21 +59,27 @@ def _apart(A: np.ndarray, B: np.ndarray, c: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm((B[:3, :3] - A[:3, :3]) @ c + B[:3, 3] - A[:3, 3])), _angle_deg(A[:3, :3].T @ B[:3, :3])
 
 
-def straight_line(A: np.ndarray, B: np.ndarray, c: np.ndarray, s: ExpertSettings) -> list[np.ndarray]:
-    """Poses from A to B (both included): centroid lerp, rotation slerp, in the fewest equal steps within
-    ``s.step_m`` and ``s.step_deg``."""
+def _between(A: np.ndarray, B: np.ndarray, c: np.ndarray, fractions) -> list[np.ndarray]:
+    """Poses at ``fractions`` of the straight line from A to B: centroid lerp, rotation slerp."""
     from scipy.spatial.transform import Rotation, Slerp
 
-    dist, turn = _apart(A, B, c)
-    n = max(1, math.ceil(max(dist / s.step_m, turn / s.step_deg) - 1e-9))
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))
     ca, cb = A[:3, :3] @ c + A[:3, 3], B[:3, :3] @ c + B[:3, 3]
     out = []
-    for f in np.linspace(0.0, 1.0, n + 1):
+    for f in fractions:
         T = np.eye(4)
         T[:3, :3] = slerp([f]).as_matrix()[0]
         T[:3, 3] = (1 - f) * ca + f * cb - T[:3, :3] @ c
         out.append(T)
+    return out
+
+
+def straight_line(A: np.ndarray, B: np.ndarray, c: np.ndarray, s: ExpertSettings) -> list[np.ndarray]:
+    """Poses from A to B (both included): centroid lerp, rotation slerp, in the fewest equal steps within
+    ``s.step_m`` and ``s.step_deg``."""
+    dist, turn = _apart(A, B, c)
+    n = max(1, math.ceil(max(dist / s.step_m, turn / s.step_deg) - 1e-9))
+    out = _between(A, B, c, np.linspace(0.0, 1.0, n + 1))
     out[0], out[-1] = np.array(A, float), np.array(B, float)
     return out
 
@@ -143,10 +155,36 @@ class Expert:
         if result.status != "success":
             return straight_line(W, goal, self.c, self.s), result.status
         path = cut_into_steps([T @ W_free for T in result.poses], self.c, self.s)
+        if self.s.turn == "even":
+            path = self.even_turn(path)
         up = straight_line(W, W_free, self.c, self.s)[:-1] if W_free is not W else []
         down = straight_line(goal_free, goal, self.c, self.s)[1:] if goal_free is not goal else []
         how = "success" if W_free is W and goal_free is goal else "success_lifted"
         return [*up, *path, *down], how
+
+    def even_turn(self, poses: list[np.ndarray]) -> list[np.ndarray]:
+        """The path's centroid positions kept, its rotation re-timed: the slerp from the first pose's rotation to
+        the last's, at each pose's fraction of the centroid's travel, cut into steps again. Returned only if every
+        pose between the ends, and the midpoint of every step, is collision-free; else ``poses`` unchanged."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        centres = np.array([T[:3, :3] @ self.c + T[:3, 3] for T in poses])
+        travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+        if len(poses) < 3 or travel[-1] < 1e-9:
+            return poses
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([poses[0][:3, :3], poses[-1][:3, :3]])))
+        retimed = []
+        for f, p in zip(travel / travel[-1], centres):
+            T = np.eye(4)
+            T[:3, :3] = slerp([f]).as_matrix()[0]
+            T[:3, 3] = p - T[:3, :3] @ self.c
+            retimed.append(T)
+        retimed[0], retimed[-1] = poses[0], poses[-1]
+        out = cut_into_steps(retimed, self.c, self.s)
+        checks = out[1:-1] + [_between(A, B, self.c, [0.5])[0] for A, B in zip(out[:-1], out[1:])]
+        if any(self.checker.in_collision(T) for T in checks):
+            return poses
+        return out
 
     def lifted(self, T: np.ndarray, most: float = 0.15, step: float = 0.01) -> np.ndarray | None:
         """T if the action there is free, else T raised by the least multiple of ``step`` (up to ``most``) that

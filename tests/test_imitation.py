@@ -97,6 +97,71 @@ def test_expert_steps_go_around_the_wall_and_reach_the_goal():
     assert expert.checker.in_collision(line[len(line) // 2])  # the straight way is through the wall
 
 
+def _turned_wall_demo(rng, deg):
+    """The wall demo with its goal also turned ``deg`` about z (about the cube's centroid)."""
+    demo = _wall_demo(rng)
+    c = demo.action_points.astype(np.float64).mean(axis=0)
+    R = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    T = np.array(demo.transform, float)
+    T[:3, :3], T[:3, 3] = R, T[:3, 3] + c - R @ c
+    demo.transform = T
+    return demo
+
+
+def _path_turns(steps):
+    """The steps' turns added up, and the turn of the steps composed (degrees)."""
+    total, net = 0.0, np.eye(3)
+    for d in steps:
+        R = np.asarray(d.transform)[:3, :3]
+        total += np.degrees(Rotation.from_matrix(R).magnitude())
+        net = R @ net
+    return total, float(np.degrees(Rotation.from_matrix(net).magnitude()))
+
+
+def test_an_even_turn_spreads_the_net_turn_over_the_way_around_the_wall():
+    """--turn even: the planner's way around the wall, its turn re-timed: the steps turn no more in all than
+    from start to goal, every state is free, and the steps still compose into the goal."""
+    from taxpose_cli.imitation import Expert
+
+    demo = _turned_wall_demo(np.random.default_rng(1), 40.0)
+    s = ExpertSettings(step_m=0.05, step_deg=10.0, voxel=0.02, turn="even")
+    steps, how = trajectory_demos(demo, s)
+    assert how == "success"
+    total, net = _path_turns(steps)
+    assert net == pytest.approx(40.0, abs=1e-3) and total == pytest.approx(40.0, abs=0.1)
+    planned, _ = _path_turns(trajectory_demos(demo, ExpertSettings(step_m=0.05, step_deg=10.0, voxel=0.02))[0])
+    assert planned > total + 1.0  # the planner's own path turns more than it must
+    expert = Expert(demo.action_points, demo.anchor_points, s)
+    T = np.eye(4)
+    for k, d in enumerate(steps):
+        assert not expert.checker.in_collision(T), f"state {k} is in the wall"
+        T = d.transform @ T
+    assert np.allclose(T, demo.transform, atol=1e-6)
+
+
+def test_an_even_turn_that_would_collide_keeps_the_planned_turns():
+    """A path whose turn wanders is re-timed to the straight line's turns where nothing is in the way, and kept
+    as it is where a re-timed pose would collide."""
+    from taxpose_cli.imitation import Expert
+
+    demo = _turned_wall_demo(np.random.default_rng(1), 40.0)
+    expert = Expert(demo.action_points, demo.anchor_points, ExpertSettings(turn="even"))
+    c = expert.c
+    poses = straight_line(np.eye(4), demo.transform, c, expert.s)  # turns evenly already
+    wander = [T.copy() for T in poses]
+    for k, T in enumerate(wander[1:-1], 1):  # the same positions, turned 15 deg further on the way
+        R = Rotation.from_euler("z", 15.0, degrees=True).as_matrix() @ T[:3, :3]
+        T[:3, 3] = T[:3, :3] @ c + T[:3, 3] - R @ c
+        T[:3, :3] = R
+    expert.checker.in_collision = lambda T: False  # (this straight line is through the wall: no wall)
+    retimed = expert.even_turn(wander)
+    assert len(retimed) == len(poses)  # nothing in the way: re-timed to the even turn
+    for A, B in zip(retimed, poses):
+        assert np.allclose(A, B, atol=1e-9)
+    expert.checker.in_collision = lambda T: True  # a re-timed pose that collides: the path is kept as planned
+    assert expert.even_turn(wander) is wander
+
+
 def test_overfit_a_step_policy_and_roll_it_out_to_the_goal(tmp_path):
     """Train the E2E step network through the CLI on one straight trajectory; its rollout reaches the goal."""
     from taxpose_cli.cli import app
@@ -341,3 +406,18 @@ def test_a_rollout_step_is_the_policy_on_the_moved_scene_subsampled_afresh(tmp_p
         step = after @ np.linalg.inv(before)
         assert np.linalg.norm(step[:3, 3]) > 0.01  # it moves
         assert np.allclose(step, T, atol=1e-4)
+
+
+def test_data_trajectories_turn_is_recorded_and_checked(tmp_path):
+    from taxpose_cli.cli import app
+
+    write_dataset(tmp_path / "demos.h5", [_turned_wall_demo(np.random.default_rng(1), 40.0)], task="partnet.in",
+                  phase="train")
+    run = CliRunner()
+    args = ["data", "trajectories", str(tmp_path / "demos.h5"), "-o", str(tmp_path / "even.h5"), "--turn"]
+    r = run.invoke(app, [*args, "sideways"])
+    assert r.exit_code != 0 and "--turn" in r.output and not (tmp_path / "even.h5").exists()
+    r = run.invoke(app, [*args, "even"])
+    assert r.exit_code == 0, r.output
+    assert Dataset(tmp_path / "even.h5").info.generator["turn"] == "even"
+    assert _path_turns(list(Dataset(tmp_path / "even.h5")))[0] == pytest.approx(40.0, abs=0.1)

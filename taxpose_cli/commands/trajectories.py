@@ -16,10 +16,15 @@ from typing import Optional
 import typer
 
 
-def _settings(step_m, step_deg, max_checks, voxel, seed):
+def _settings(step_m, step_deg, max_checks, voxel, seed, turn):
     from taxpose_cli.imitation import ExpertSettings
 
-    return ExpertSettings(step_m=step_m, step_deg=step_deg, max_checks=max_checks, voxel=voxel, seed=seed)
+    return ExpertSettings(step_m=step_m, step_deg=step_deg, max_checks=max_checks, voxel=voxel, seed=seed,
+                          turn=turn)
+
+
+TURN_HELP = ("How the expert's path turns: planned (the planner's own turns; a sampling planner's wander) or "
+             "even (the turn from start to goal spread over the path's travel, where that is collision-free).")
 
 
 def _write(out: Path, info, total: int, generator: dict, jobs, restart: bool) -> dict:
@@ -64,6 +69,7 @@ def trajectories(
     max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
     voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
     seed: int = typer.Option(0, "--seed", help="Planner seed."),
+    turn: str = typer.Option("planned", "--turn", help=TURN_HELP),
     shard: Optional[str] = typer.Option(None, "--shard", help="I/N: plan only the I-th of N contiguous blocks of "
                                                                 "the demos; `taxpose data merge` of the N outputs "
                                                                 "in order hold the unsharded run's steps."),
@@ -78,7 +84,7 @@ def trajectories(
     from taxpose_cli.errors import TaxposeError
     from taxpose_cli.imitation import trajectory_demos
 
-    s = _settings(step_m, step_deg, max_checks, voxel, seed)
+    s = _settings(step_m, step_deg, max_checks, voxel, seed, turn)
     if out.exists():
         raise TaxposeError(out, "exists: remove it first")
     source = Dataset(data)
@@ -112,6 +118,7 @@ def dagger(
     max_checks: int = typer.Option(20_000, "--max-checks", help="Collision checks the planner may spend per plan."),
     voxel: float = typer.Option(0.02, "--voxel", help="Reconstruction grid of the clouds (m)."),
     seed: int = typer.Option(0, "--seed", help="Planner and downsampling seed."),
+    turn: str = typer.Option("planned", "--turn", help=TURN_HELP),
     device: str = typer.Option("auto", "--device", help="Where the policy runs: auto, cpu or cuda."),
     shard: Optional[str] = typer.Option(None, "--shard", help="I/N: roll out only the I-th of N contiguous blocks "
                                                                 "of the starts (shard 0 also copies --steps); "
@@ -131,7 +138,7 @@ def dagger(
     from taxpose_cli.imitation import relabel
     from taxpose_cli.inference import Predictor
 
-    s = _settings(step_m, step_deg, max_checks, voxel, seed)
+    s = _settings(step_m, step_deg, max_checks, voxel, seed, turn)
     if out.exists():
         raise TaxposeError(out, "exists: remove it first")
     if states < 1:
