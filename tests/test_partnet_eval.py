@@ -224,6 +224,7 @@ def test_expert_turns_sum_a_paths_steps_against_its_net_turn(tmp_path):
     assert r["path_turn_deg"]["mean"] == pytest.approx((40.0 + 30.0) / 2)
     assert r["path_net_turn_deg"]["mean"] == pytest.approx((0.0 + 30.0) / 2, abs=1e-4)
     assert r["turn_deg_per_step"]["mean"] == pytest.approx(70.0 / 4)
+    assert r["paths_within_1deg_of_net"] == 1  # the 30 deg one
 
 
 def test_the_identity_step_is_off_by_each_steps_own_turn(tmp_path):

@@ -109,6 +109,7 @@ def expert_turns(steps_file: Path, cfg=None) -> dict:
                                   "p90": float(np.percentile(a, 90))},
             "path_turn_deg": {"mean": float(total.mean()), "median": float(np.median(total))},
             "path_net_turn_deg": {"mean": float(net.mean()), "median": float(np.median(net))},
+            "paths_within_1deg_of_net": int(np.sum(total - net < 1.0)),
             **({"identity_step_on_validation": identity_step(list(ds), cfg)} if cfg is not None else {})}
 
 
