@@ -39,11 +39,14 @@ def not_moving(data: Path) -> dict:
 
 
 def _turn_deg(R) -> float:
+    """The angle (degrees) that rotation matrix R turns."""
     import math
 
     import numpy as np
 
-    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1) / 2))))
+    from taxpose_cli.geometry import rotation_angle
+
+    return math.degrees(rotation_angle(np.eye(3), R))
 
 
 def rollout_lengths(model: Path, data: Path, every: int = 28) -> dict:
