@@ -156,13 +156,11 @@ def dagger(
     policy = Predictor(model, device, "auto", seed)
     if policy.cfg.policy.max_steps < 1:
         raise TaxposeError(model, "is not a step policy (policy.max_steps = 0)")
-    earlier = None  # loaded only where it is copied (the first shard); every shard checks its task
-    if steps is not None:
-        if first:
-            earlier = Dataset(steps)
-        earlier_info = earlier.info if first else read_info(steps)
-        if earlier_info.task != source.info.task:
-            raise TaxposeError(steps, f"is of task {earlier_info.task}, not {source.info.task}")
+    earlier = Dataset(steps) if steps is not None and first else None  # loaded only where it is copied
+    if steps is not None:  # every shard checks its task
+        task = (earlier.info if earlier is not None else read_info(steps)).task
+        if task != source.info.task:
+            raise TaxposeError(steps, f"is of task {task}, not {source.info.task}")
     generator = {"expert": "ompl-se3", "dagger_policy": str(model), "source": str(data),
                  "aggregated": str(steps) if steps else None, "states": states, "demos": round_demos, **vars(s),
                  **({"shard": shard} if shard is not None else {})}
