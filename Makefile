@@ -352,7 +352,8 @@ pn_train = taxpose train $(1) --val $(2) -o $(3) $(PN_SET) $(4) $(PN_STOP) $(cal
 PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
-	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_reference.json
+	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_e2e_dagger2.json \
+	results/partnet_reference.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 --workers 2 -o $@
 data/partnet/all_val.h5:
@@ -406,8 +407,9 @@ pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	$(call pn_dagger,$<,data/partnet/all_steps.h5)
-# a second E2E DAgger round (not a Table 9 row: does another round help?): E2E DAgger rolled out, its states
-# relabelled and aggregated with the first round's aggregate, and a policy trained anew on that
+# a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
+# validation pairs): E2E DAgger rolled out, its states relabelled and aggregated with the first round's aggregate,
+# and a policy trained anew on that
 data/partnet/dagger2_e2e_dagger.h5: runs/partnet_e2e_dagger/model.pt data/partnet/dagger_e2e_bc.h5
 	$(call pn_dagger,$<,data/partnet/dagger_e2e_bc.h5)
 runs/partnet_e2e_dagger2/model.pt: data/partnet/dagger2_e2e_dagger.h5 data/partnet/all_val_steps.h5
