@@ -166,19 +166,13 @@ class Expert:
         """The path's centroid positions kept, its rotation re-timed: the slerp from the first pose's rotation to
         the last's, at each pose's fraction of the centroid's travel, cut into steps again. Returned only if every
         pose between the ends, and the midpoint of every step, is collision-free; else ``poses`` unchanged."""
-        from scipy.spatial.transform import Rotation, Slerp
-
         centres = np.array([T[:3, :3] @ self.c + T[:3, 3] for T in poses])
         travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
         if len(poses) < 3 or travel[-1] < 1e-9:
             return poses
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([poses[0][:3, :3], poses[-1][:3, :3]])))
-        retimed = []
-        for f, p in zip(travel / travel[-1], centres):
-            T = np.eye(4)
-            T[:3, :3] = slerp([f]).as_matrix()[0]
+        retimed = _between(poses[0], poses[-1], self.c, travel / travel[-1])  # the turns at the travel's fractions
+        for T, p in zip(retimed, centres):  # ... at the planned centroids
             T[:3, 3] = p - T[:3, :3] @ self.c
-            retimed.append(T)
         retimed[0], retimed[-1] = poses[0], poses[-1]
         out = cut_into_steps(retimed, self.c, self.s)
         checks = out[1:-1] + [_between(A, B, self.c, [0.5])[0] for A, B in zip(out[:-1], out[1:])]
