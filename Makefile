@@ -378,16 +378,24 @@ runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # The expert plans in PN_EXPERT_SHARDS processes, contiguous blocks of the pairs merged in order (the same steps
 # in the same order as one process's); each shard resumes on its own.
 PN_EXPERT_SHARDS ?= 2
-# how the expert's paths turn (`--turn`): planned (the planner's own turns, as the rows were made) or even
-PN_EXPERT_TURN ?= planned
 pn_expert_shards = $(shell seq 0 $$(($(PN_EXPERT_SHARDS) - 1)))
-data/partnet/%_steps.h5: data/partnet/%.h5
-	printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
-	taxpose data trajectories $< -o $@.shard{}.h5 --turn $(PN_EXPERT_TURN) --shard {}/$(PN_EXPERT_SHARDS)'
-	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@
+# pn_steps: the expert's step demos of the pairs $(1), its paths turning as `--turn $(2)` says, written to $@
+pn_steps = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
+	taxpose data trajectories $(1) -o $@.shard{}.h5 --turn $(2) --shard {}/$(PN_EXPERT_SHARDS)' && \
+	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@ && \
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
+# the rows' expert: the planner's own turns
+data/partnet/%_steps.h5: data/partnet/%.h5
+	$(call pn_steps,$<,planned)
+# the expert whose paths turn evenly from start to goal where that is free (`--turn even`; the E2E BC line under
+# the rows): its steps are data/partnet/{all,all_val}_even_steps.h5
+data/partnet/%_even_steps.h5: data/partnet/%.h5
+	$(call pn_steps,$<,even)
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc $(PN_STEP_SELECT))
+# E2E BC on the even-turning expert's steps, chosen on its validation steps (the line under the E2E BC row)
+runs/partnet_e2e_bc_even/model.pt: data/partnet/all_even_steps.h5 data/partnet/all_val_even_steps.h5
+	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_bc_even,--method e2e-bc $(PN_STEP_SELECT))
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow $(PN_STEP_SELECT))
 # a step policy's validations are ranked by its steps' translation error: a step turns at most 10 deg, and a
@@ -399,19 +407,20 @@ PN_DAGGER_DEMOS ?= 100
 PN_DAGGER_STATES ?= 8
 # the round rolls out in PN_EXPERT_SHARDS processes too (contiguous blocks of the starts, the first after the
 # steps; merged in order, the unsharded aggregate)
-# pn_dagger: the round of policy $(1) aggregated with the earlier steps $(2), written to $@
+# pn_dagger: the round of policy $(1) aggregated with the earlier steps $(2), written to $@, the expert turning
+# as `--turn $(3)` says (as it did for those steps)
 pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{} sh -c 'test -f $@.shard{}.h5 || \
 	taxpose data dagger data/partnet/all.h5 -m $(1) --steps $(2) -o $@.shard{}.h5 \
-	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --turn $(PN_EXPERT_TURN) --shard {}/$(PN_EXPERT_SHARDS)' && \
+	--demos $(PN_DAGGER_DEMOS) --states $(PN_DAGGER_STATES) --turn $(3) --shard {}/$(PN_EXPERT_SHARDS)' && \
 	taxpose data merge $(foreach i,$(pn_expert_shards),$@.shard$(i).h5) -o $@ && \
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
-	$(call pn_dagger,$<,data/partnet/all_steps.h5)
+	$(call pn_dagger,$<,data/partnet/all_steps.h5,planned)
 # a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
 # validation pairs): E2E DAgger rolled out, its states relabelled and aggregated with the first round's aggregate,
 # and a policy trained anew on that
 data/partnet/dagger2_e2e_dagger.h5: runs/partnet_e2e_dagger/model.pt data/partnet/dagger_e2e_bc.h5
-	$(call pn_dagger,$<,data/partnet/dagger_e2e_bc.h5)
+	$(call pn_dagger,$<,data/partnet/dagger_e2e_bc.h5,planned)
 runs/partnet_e2e_dagger2/model.pt: data/partnet/dagger2_e2e_dagger.h5 data/partnet/all_val_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger2,--method e2e-dagger $(PN_STEP_SELECT))
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5

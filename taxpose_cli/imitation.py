@@ -163,21 +163,52 @@ class Expert:
         return [*up, *path, *down], how
 
     def even_turn(self, poses: list[np.ndarray]) -> list[np.ndarray]:
-        """The path's centroid positions kept, its rotation re-timed: the slerp from the first pose's rotation to
-        the last's, at each pose's fraction of the centroid's travel, cut into steps again. Returned only if every
-        pose between the ends, and the midpoint of every step, is collision-free; else ``poses`` unchanged."""
+        """The path's centroid positions kept, its rotation re-timed: between poses whose planned rotation is
+        kept (at first the two ends), the slerp from one's rotation to the next's at each pose's fraction of the
+        centroid's travel. A re-timed pose, or the midpoint of a re-timed step, that collides keeps its planned
+        rotation instead (both ends of the step), and the stretches between are re-timed again, until every
+        re-timed pose and midpoint is free; then cut into steps again. ``poses`` unchanged if every pose keeps
+        its planned rotation, or if the new cut's poses or midpoints collide."""
         centres = np.array([T[:3, :3] @ self.c + T[:3, 3] for T in poses])
         travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
-        if len(poses) < 3 or travel[-1] < 1e-9:
+        n = len(poses)
+        if n < 3 or travel[-1] < 1e-9:
             return poses
-        retimed = _between(poses[0], poses[-1], self.c, travel / travel[-1])  # the turns at the travel's fractions
-        for T, p in zip(retimed, centres):  # ... at the planned centroids
-            T[:3, 3] = p - T[:3, :3] @ self.c
-        retimed[0], retimed[-1] = poses[0], poses[-1]
-        out = cut_into_steps(retimed, self.c, self.s)
-        checks = out[1:-1] + [_between(A, B, self.c, [0.5])[0] for A, B in zip(out[:-1], out[1:])]
-        if any(self.checker.in_collision(T) for T in checks):
+        collides = self.checker.in_collision
+        keep = {0, n - 1}
+        while True:
+            retimed = self._retimed(poses, centres, travel, sorted(keep))
+            bad = {j for j in range(1, n - 1) if j not in keep and collides(retimed[j])}
+            for j in range(n - 1):
+                if not {j, j + 1} <= keep and collides(_between(retimed[j], retimed[j + 1], self.c, [0.5])[0]):
+                    bad |= {j, j + 1}  # (a step between two kept poses is the planned one)
+            bad -= keep
+            if not bad:
+                break
+            keep |= bad
+        if len(keep) == n:
             return poses
+        out = cut_into_steps(retimed, self.c, self.s)  # (it may thin the steps, or add poses between them)
+        kept = {id(retimed[j]) for j in keep}
+        checks = [T for T in out[1:-1] if id(T) not in kept]
+        checks += [_between(A, B, self.c, [0.5])[0] for A, B in zip(out[:-1], out[1:])
+                   if not (id(A) in kept and id(B) in kept)]
+        if any(collides(T) for T in checks):
+            return poses
+        return out
+
+    def _retimed(self, poses, centres, travel, keep: list[int]) -> list[np.ndarray]:
+        """Poses at the planned centroids, with the planned rotations at the ``keep`` indices (sorted, the ends
+        among them) and between two of them the slerp of their rotations at the travel's fractions."""
+        out = [np.array(T, float) for T in poses]
+        for a, b in zip(keep[:-1], keep[1:]):
+            if b - a < 2:
+                continue
+            span = travel[b] - travel[a]
+            f = (travel[a:b + 1] - travel[a]) / span if span > 1e-9 else np.linspace(0.0, 1.0, b - a + 1)
+            for j, T in zip(range(a + 1, b), _between(poses[a], poses[b], self.c, f[1:-1])):
+                T[:3, 3] = centres[j] - T[:3, :3] @ self.c
+                out[j] = T
         return out
 
     def lifted(self, T: np.ndarray, most: float = 0.15, step: float = 0.01) -> np.ndarray | None:

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from taxpose_cli.dataset import Dataset, Demo, write_dataset
-from taxpose_cli.imitation import ExpertSettings, _apart, cut_into_steps, straight_line, trajectory_demos
+from taxpose_cli.imitation import ExpertSettings, _apart, _between, cut_into_steps, straight_line, trajectory_demos
 from taxpose_cli.plugins import register, unregister
 
 TINY_PN = ["goal_flow.sa1_npoint=64", "goal_flow.sa1_radius=0.2", "goal_flow.sa1_nsample=32", "goal_flow.sa1_width=16",
@@ -160,6 +160,50 @@ def test_an_even_turn_that_would_collide_keeps_the_planned_turns():
         assert np.allclose(A, B, atol=1e-9)
     expert.checker.in_collision = lambda T: True  # a re-timed pose that collides: the path is kept as planned
     assert expert.even_turn(wander) is wander
+
+
+def test_an_even_turn_keeps_the_planned_turns_only_where_the_re_timed_ones_collide():
+    """Where only the planned rotation is free (a narrow stretch in the middle of the path), those poses keep it
+    and the stretches before and after are re-timed between their planned ends: less turn in all than planned,
+    every pose and re-timed step's midpoint free, the ends unchanged."""
+    from taxpose_cli.imitation import Expert
+
+    demo = _turned_wall_demo(np.random.default_rng(1), 40.0)
+    expert = Expert(demo.action_points, demo.anchor_points, ExpertSettings(turn="even"))
+    c = expert.c
+    poses = straight_line(np.eye(4), demo.transform, c, expert.s)
+    n = len(poses)
+    assert n >= 9
+    rng = np.random.default_rng(3)
+    wander = [T.copy() for T in poses]
+    for T in wander[1:-1]:  # the same positions, each turned 2-8 deg about z, either way
+        R = Rotation.from_euler("z", rng.choice([-1, 1]) * rng.uniform(2.0, 8.0), degrees=True).as_matrix() @ T[:3, :3]
+        T[:3, 3] = T[:3, :3] @ c + T[:3, 3] - R @ c
+        T[:3, :3] = R
+    centres = np.array([T[:3, :3] @ c + T[:3, 3] for T in wander])
+    narrow = set(range(n // 2 - 1, n // 2 + 2))
+
+    def in_collision(T):  # in the narrow stretch, anything but the planned rotation (within 0.5 deg) collides
+        j = int(np.argmin(np.linalg.norm(centres - (T[:3, :3] @ c + T[:3, 3]), axis=1)))
+        return j in narrow and _apart(T, wander[j], np.zeros(3))[1] > 0.5
+
+    expert.checker.in_collision = in_collision
+    retimed = expert.even_turn(wander)
+    assert retimed is not wander and len(retimed) == n
+    assert np.allclose(retimed[0], wander[0]) and np.allclose(retimed[-1], wander[-1])
+    for j in narrow:
+        assert np.allclose(retimed[j], wander[j], atol=1e-9)
+    assert not any(in_collision(T) for T in retimed)
+    for j in range(n - 1):  # the re-timed steps' midpoints (a step between two planned poses is the planned one)
+        if not (j in narrow and j + 1 in narrow):
+            assert not in_collision(_between(retimed[j], retimed[j + 1], c, [0.5])[0]), f"step {j}"
+
+    def turns(path):
+        return sum(_apart(A, B, c)[1] for A, B in zip(path[:-1], path[1:]))
+
+    assert turns(retimed) < turns(wander) - 10.0
+    changed = [j for j in range(1, n - 1) if not np.allclose(retimed[j], wander[j], atol=1e-6)]
+    assert changed and min(changed) < min(narrow) and max(changed) > max(narrow)  # re-timed on both sides
 
 
 def test_overfit_a_step_policy_and_roll_it_out_to_the_goal(tmp_path):
