@@ -126,6 +126,10 @@ def main(argv: list[str]) -> None:
         k = argv.index("--steps")
         steps_file = Path(argv[k + 1])
         del argv[k:k + 2]
+    if len(argv) < 2 or {"-h", "--help"} & set(argv):
+        print("usage: python -m taxpose_partnet.reference OUT DATA [--steps STEPS_FILE] [STEP_POLICY ...]",
+              file=sys.stderr)
+        raise SystemExit(0 if {"-h", "--help"} & set(argv) else 2)
     out, data, models = Path(argv[0]), Path(argv[1]), [Path(m) for m in argv[2:]]
     cfg = None
     if models:  # the validation samples of the first policy's training (the step policies share them)
