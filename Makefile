@@ -353,7 +353,7 @@ PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
 	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_e2e_dagger2.json \
-	results/partnet_reference.json
+	results/partnet_e2e_bc_even.json results/partnet_reference.json results/partnet_reference_even.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 --workers 2 -o $@
 data/partnet/all_val.h5:
@@ -433,6 +433,10 @@ results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/mo
 		data/partnet/all_val_steps.h5
 	$(PYTHON) -m taxpose_partnet.reference $@ data/partnet/all_test.h5 --steps data/partnet/all_val_steps.h5 \
 	$(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt)
+# the same for E2E BC on the even-turning expert, against that expert's validation steps
+results/partnet_reference_even.json: runs/partnet_e2e_bc_even/model.pt data/partnet/all_test.h5 \
+		data/partnet/all_val_even_steps.h5
+	$(PYTHON) -m taxpose_partnet.reference $@ data/partnet/all_test.h5 --steps data/partnet/all_val_even_steps.h5 $<
 results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 # the same on the 100 validation pairs (seen instances, seed 2): for choosing between runs, e.g. whether a second

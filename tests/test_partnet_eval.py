@@ -77,6 +77,27 @@ def test_a_cell_is_the_mean_of_its_pairs():
     assert out["average"]["rot_err_deg"] == pytest.approx(6.0)
 
 
+def test_the_table_names_the_instances_it_scores():
+    """Validation pairs (split train: seen instances) are not called unseen; test pairs are; a file that does not
+    say is neither."""
+    from io import StringIO
+
+    from rich.console import Console
+
+    from taxpose_partnet.evaluate import print_tables
+
+    recs = [{"goal": "in", "category": "oven", "rot_err_deg": 1.0, "trans_err_m": 0.1}]
+    titles = {}
+    for split in ("train", "test", None):
+        buf = StringIO()
+        print_tables({"method": "taxpose", "pairs": 1, "split": split, **aggregate(recs)},
+                     Console(file=buf, width=120))
+        titles[split] = " ".join(buf.getvalue().split("category")[0].split())  # the title, unwrapped
+    assert "on seen anchors" in titles["train"] and "unseen" not in titles["train"]
+    assert "on unseen anchors" in titles["test"]
+    assert "on anchors" in titles[None] and "seen" not in titles[None]
+
+
 def _taxpose_checkpoint(path, task="partnet.in", goal_names=()):
     from conftest import untrained_checkpoint
 
@@ -177,6 +198,7 @@ def test_eval_makes_its_own_test_pairs(cli, tmp_path):
     res = json.loads(out.read_text())
     assert res["pairs"] == 2 and set(res["per_goal"]) == {"on"}
     assert all(r["anchor_id"].split("/")[1] in _unseen() for r in res["results"])
+    assert res["split"] == "test" and "on unseen anchors" in " ".join(r.output.split())  # the table's title
 
 
 def _unseen():

@@ -195,7 +195,9 @@ def run(models: list[_Method], data: Path) -> dict:
         name, info = models[0].name, models[0].info
     else:
         name, info = f"{models[0].name} per goal", {g: m.info for g, m in table.items()}
-    return {"method": name, "model": info, "data": str(data), "pairs": len(records),
+    # the instances' split as the pairs were made: train (seen instances: validation pairs) or test (unseen)
+    return {"method": name, "model": info, "data": str(data), "split": ds.info.generator.get("split"),
+            "pairs": len(records),
             "metrics": {"rot_err_deg": "E_R: geodesic angle of R_pred^T R_gt, degrees",
                         "trans_err_m": "E_t: L2 distance of the translations, metres"},
             "averaging": "cell = mean over a (goal, category)'s pairs; per goal = mean of its cells over categories; "
@@ -237,7 +239,8 @@ def print_tables(results: dict, console=None) -> None:
     console = console or Console(stderr=True)
     goals = [g for g in ("in", "on", "left", "right") if g in results["per_goal"]]
     goals += sorted(set(results["per_goal"]) - set(goals))
-    t = Table(title=f"{results['method']}: goal inference errors on unseen anchors, {results['pairs']} pairs "
+    anchors = {"test": "unseen anchors", "train": "seen anchors"}.get(results.get("split"), "anchors")
+    t = Table(title=f"{results['method']}: goal inference errors on {anchors}, {results['pairs']} pairs "
                     "(E_R °, E_t m)", box=box.SIMPLE_HEAD, padding=0)
     t.add_column("category", no_wrap=True, min_width=10)
     for g in [*goals, "all"]:
