@@ -188,8 +188,10 @@ class Expert:
             keep |= bad
         if len(keep) == n:
             return poses
-        out = cut_into_steps(retimed, self.c, self.s)  # (it may thin the steps, or add poses between them)
-        kept = {id(retimed[j]) for j in keep}
+        out = cut_into_steps(retimed, self.c, self.s)
+        if len(out) == n and all(A is B for A, B in zip(out, retimed)):
+            return out  # (the loop checked these poses and steps)
+        kept = {id(retimed[j]) for j in keep}  # the cut thinned the steps or added poses between them: check anew
         checks = [T for T in out[1:-1] if id(T) not in kept]
         checks += [_between(A, B, self.c, [0.5])[0] for A, B in zip(out[:-1], out[1:])
                    if not (id(A) in kept and id(B) in kept)]

@@ -118,19 +118,17 @@ def expert_turns(steps_file: Path, cfg=None) -> dict:
 
 def main(argv: list[str]) -> None:
     """main OUT DATA [--steps STEPS_FILE] [STEP_POLICY ...]"""
+    import argparse
+
     from taxpose_cli.errors import atomic_write
 
-    argv = list(argv)
-    steps_file = None
-    if "--steps" in argv:
-        k = argv.index("--steps")
-        steps_file = Path(argv[k + 1])
-        del argv[k:k + 2]
-    if len(argv) < 2 or {"-h", "--help"} & set(argv):
-        print("usage: python -m taxpose_partnet.reference OUT DATA [--steps STEPS_FILE] [STEP_POLICY ...]",
-              file=sys.stderr)
-        raise SystemExit(0 if {"-h", "--help"} & set(argv) else 2)
-    out, data, models = Path(argv[0]), Path(argv[1]), [Path(m) for m in argv[2:]]
+    parser = argparse.ArgumentParser(prog="python -m taxpose_partnet.reference")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("data", type=Path)
+    parser.add_argument("models", type=Path, nargs="*", metavar="STEP_POLICY")
+    parser.add_argument("--steps", type=Path, default=None, metavar="STEPS_FILE")
+    args = parser.parse_intermixed_args(argv)
+    out, data, models, steps_file = args.out, args.data, args.models, args.steps
     cfg = None
     if models:  # the validation samples of the first policy's training (the step policies share them)
         from taxpose_cli.inference import Predictor
