@@ -416,6 +416,11 @@ pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	$(call pn_dagger,$<,data/partnet/all_steps.h5,planned)
+# E2E DAgger on the even-turning expert: one round on its E2E BC, relabelled by that expert
+data/partnet/dagger_e2e_bc_even.h5: runs/partnet_e2e_bc_even/model.pt data/partnet/all_even_steps.h5
+	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
+runs/partnet_e2e_dagger_even/model.pt: data/partnet/dagger_e2e_bc_even.h5 data/partnet/all_val_even_steps.h5
+	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_dagger_even,--method e2e-dagger $(PN_STEP_SELECT))
 # a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
 # validation pairs): E2E DAgger rolled out, its states relabelled and aggregated with the first round's aggregate,
 # and a policy trained anew on that
