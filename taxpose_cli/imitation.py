@@ -174,7 +174,14 @@ class Expert:
         n = len(poses)
         if n < 3 or travel[-1] < 1e-9:
             return poses
-        collides = self.checker.in_collision
+        seen: dict[bytes, bool] = {}  # a stretch that a pass leaves as it was is not checked again
+
+        def collides(T):
+            key = T.tobytes()
+            if key not in seen:
+                seen[key] = self.checker.in_collision(T)
+            return seen[key]
+
         keep = {0, n - 1}
         while True:
             retimed = self._retimed(poses, centres, travel, sorted(keep))
