@@ -134,6 +134,7 @@ def train(
     finish: bool = False,
     started: float | None = None,
     report: dict | None = None,
+    init: Path | None = None,
 ) -> dict:
     """Train a TAX-Pose model on ``demos``; returns the final validation metrics.
 
@@ -148,7 +149,11 @@ def train(
     ``finish`` (with ``resume``) trains no further: it writes ``model.pt`` from the run as it stands (the best
     validation's when stopping on validation), e.g. to make a budget-stopped or killed run final.
     ``started``: the ``time.perf_counter()`` the run's clock starts from (default: now); every metrics line
-    gets ``elapsed_s``, accumulated over resumes. ``report``, if given, is filled with {"stopped": "steps" |
+    gets ``elapsed_s``, accumulated over resumes. ``init``: a model file (``model.pt``, or ``taxpose export``'s,
+    int8 weights dequantized) whose weights a new run starts from, with a new optimiser and step 0: fine-tuning,
+    or going on from a model whose run is gone; its model settings and goals must be the run's, and when
+    stopping on validation it is validated first, as step 0, so ``model.pt`` is the start again if no step
+    does better (ignored on resume, where the checkpoint has the weights). ``report``, if given, is filled with {"stopped": "steps" |
     "until" | "patience" | "max_minutes" | "finished", "step", "best_step", "elapsed_s"}.
     """
     t_start = time.perf_counter() if started is None else started
@@ -192,6 +197,12 @@ def train(
                                      f"({saved_stop['select']}, {saved_stop.get('until')!r})")
     elif dist.main and last.exists():
         raise TaxposeError(out_dir, "already holds a run (checkpoints/last.pt): pass --resume, or a new --out")
+    if init is not None and pretrained:
+        raise TaxposeError("--init", "starts from a whole model's weights: not with --pretrained-*")
+    init_info = state.get("init") if state else None
+    start_weights = None
+    if init is not None and state is None:
+        start_weights, init_info = _initial_weights(init, cfg, goal_names, task)
 
     torch.manual_seed(cfg.train.seed)
     model = build_network(cfg).to(dev)
@@ -207,6 +218,8 @@ def train(
         if len(sampler_states) != dist.world:
             raise TaxposeError(last, f"checkpoint was written by {len(sampler_states)} processes, not {dist.world}")
         sampler.load_state_dict(sampler_states[dist.rank])
+    elif start_weights is not None:
+        model.load_state_dict(start_weights)
     elif pretrained:
 
         if cfg.model.method != "taxpose":
@@ -253,6 +266,8 @@ def train(
                    "sampler_states": states, "metrics": metrics, "precision": prec, "elapsed_s": elapsed()}
         if stopping:
             payload["stop"] = stop.state_dict()
+        if init_info:
+            payload["init"] = init_info
         save_checkpoint(ckpt_dir / f"step_{step:06d}.pt", payload)
         save_checkpoint(last, payload)
         if stopping:  # the best weights this checkpoint's state names stay; those of a killed run's future go
@@ -261,8 +276,11 @@ def train(
                     old.unlink()
 
     def model_payload(step: int, metrics: dict) -> dict:
-        return {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(), "model": model.state_dict(),
-                "step": step, "metrics": metrics, "precision": prec, "elapsed_s": elapsed()}
+        payload = {"task": task, "goal_names": list(goal_names), "config": cfg.to_dict(), "model": model.state_dict(),
+                   "step": step, "metrics": metrics, "precision": prec, "elapsed_s": elapsed()}
+        if init_info:
+            payload["init"] = init_info
+        return payload
 
     metrics: dict = dict(state.get("metrics", {})) if state else {}
 
@@ -272,6 +290,12 @@ def train(
             for e in embeds:
                 e.eval()
 
+    if dist.main and stopping and start_weights is not None and not finish:
+        # the start is a candidate too: the run's model.pt is the init model if no step validates better
+        metrics = {f"{val_name}_{k}": v for k, v in evaluate(model, val, dev, prec, cfg.train.val_symmetry).items()}
+        if stop.update(0, metrics, condition)[0]:
+            save_checkpoint(ckpt_dir / _best_name(0), model_payload(0, metrics))
+        log.write({"step": 0, **metrics, "elapsed_s": elapsed(), "best_step": stop.best_step, "init": init_info})
     train_mode()
     scheduled = cfg.train.lr_schedule != "constant" or cfg.train.warmup_steps > 0
     reasons = (None, "until", "patience", "max_minutes")
@@ -340,7 +364,7 @@ def train(
             if stopping and stop.best_step is not None:
                 final = load_checkpoint(ckpt_dir / _best_name(stop.best_step), task or None)
                 final = {k: v for k, v in final.items() if k not in ("format", "taxpose_version", "kind")}
-                best = {"step": stop.best_step, "select": select, "value": stop.best_value, "until": until,
+                best = {"step": stop.best_step, **({"init": init_info} if init_info else {}), "select": select, "value": stop.best_value, "until": until,
                         "met_until": stop.best_met, "metrics": final["metrics"], "elapsed_s": final["elapsed_s"],
                         "stopped": reason, "last_step": step}
                 final.update(best_step=stop.best_step, stopped=reason, last_step=step)
@@ -354,6 +378,24 @@ def train(
     if dist.world > 1:
         _check_replicas_agree(model, dist)
     return metrics
+
+
+def _initial_weights(path: Path, cfg: Config, goal_names: Sequence[str], task: str) -> tuple[dict, dict]:
+    """``--init``'s float32 weights and what the run records of them ({"path", "step"}), refused unless the
+    model file's model settings and goals are the run's."""
+    from taxpose_cli.checkpoint import model_state
+
+    data = load_checkpoint(path, task or None)
+    saved = from_dict(data["config"], str(path))
+    saved.model.kernels = cfg.model.kernels  # how the model is computed, not what it is
+    for section in ("model", "goal_flow"):
+        if getattr(saved, section) != getattr(cfg, section):
+            diff = [k for k, v in vars(getattr(cfg, section)).items() if getattr(getattr(saved, section), k) != v]
+            raise TaxposeError(path, f"--init model has other {section} settings than this run: {', '.join(diff)}")
+    if list(data.get("goal_names", [])) != list(goal_names):
+        raise TaxposeError(path, f"--init model's goals {list(data.get('goal_names', []))} are not the dataset's "
+                                 f"{list(goal_names)}")
+    return model_state(data, path), {"path": str(path), "step": data.get("step")}
 
 
 def _best_name(step: int | None) -> str:

@@ -482,3 +482,75 @@ def test_data_parallel_ranks_stop_together(tmp_path, tiny_dataset):
     assert info["stopped"] == "patience" and info["last_step"] < 10
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert ckpt["step"] == info["last_step"] and len(ckpt["sampler_states"]) == 2
+
+
+# -- starting from a model (--init) ----------------------------------------------------------------
+
+def worsening_validations(monkeypatch):
+    """Make every validation after the first worse than the one before (the real first one's numbers)."""
+    from taxpose_cli import training
+
+    real, calls = training.evaluate, []
+
+    def evaluate(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append(1)
+        return {k: v + 1e6 * len(calls) for k, v in out.items()}
+
+    monkeypatch.setattr(training, "evaluate", evaluate)
+
+
+def test_init_starts_from_a_models_weights_and_keeps_it_unless_a_step_validates_better(tmp_path, tiny_dataset,
+                                                                                       monkeypatch):
+    """--init loads a model's weights into a new run (step 0, new optimiser); with --patience the start is
+    validated first, as step 0, with the same numbers as the model's own last validation; when no step does
+    better, model.pt is the start again. An int8 export starts the run from its dequantized weights; a model
+    of other settings is refused, naming the file and the setting."""
+    from taxpose_cli.checkpoint import export_model, model_state
+
+    base = sets(*TINY, "train.val_every=2", "train.checkpoint_every=100")
+    first = tmp_path / "first"
+    assert invoke("train", tiny_dataset, "-o", first, *base, *sets("train.steps=6")).exit_code == 0
+    last_val = vals(first)[-1]
+    start = torch.load(first / "model.pt", weights_only=True)
+
+    moved = tmp_path / "moved"
+    result = invoke("train", tiny_dataset, "-o", moved, *base, *sets("train.steps=4"), "--patience", "5",
+                    "--init", first / "model.pt")
+    assert result.exit_code == 0, result.output
+    zero = vals(moved)[0]
+    assert zero["step"] == 0 and zero["init"] == {"path": str(first / "model.pt"), "step": 6}
+    for k in ("fit_rot_err_deg", "fit_trans_err_m"):
+        assert zero[k] == pytest.approx(last_val[k], rel=1e-5, abs=1e-6)
+    assert [r["step"] for r in vals(moved)] == [0, 2, 4]
+    trained = torch.load(moved / "checkpoints" / "last.pt", weights_only=True)
+    assert trained["step"] == 4 and trained["init"]["step"] == 6
+    assert any(not torch.equal(trained["model"][k], start["model"][k]) for k in start["model"]
+               if start["model"][k].is_floating_point())
+
+    with monkeypatch.context() as m:
+        worsening_validations(m)
+        still = tmp_path / "still"
+        result = invoke("train", tiny_dataset, "-o", still, *base, *sets("train.steps=4"), "--patience", "5",
+                        "--init", first / "model.pt")
+        assert result.exit_code == 0, result.output
+        info = json.loads((still / "best.json").read_text())
+        assert info["step"] == 0 and info["init"]["step"] == 6 and info["last_step"] == 4
+        kept = torch.load(still / "model.pt", weights_only=True)
+        assert kept["step"] == 0 and all(torch.equal(kept["model"][k], start["model"][k]) for k in start["model"])
+
+    export_model(first / "model.pt", tmp_path / "int8.pt", weights="int8")
+    shipped = torch.load(tmp_path / "int8.pt", weights_only=True)
+    assert shipped.get("quant")
+    with monkeypatch.context() as m:
+        worsening_validations(m)
+        q = tmp_path / "from_int8"
+        result = invoke("train", tiny_dataset, "-o", q, *base, *sets("train.steps=2"), "--patience", "5",
+                        "--init", tmp_path / "int8.pt")
+        assert result.exit_code == 0, result.output
+    got, want = torch.load(q / "model.pt", weights_only=True)["model"], model_state(shipped)
+    assert all(torch.equal(got[k].float(), want[k]) for k in want)
+
+    result = invoke("train", tiny_dataset, "-o", tmp_path / "other", *sets(*TINY, "model.emb_dims=16", "train.steps=2"),
+                    "--init", first / "model.pt")
+    assert result.exit_code != 0 and "model.pt" in result.output and "emb_dims" in result.output

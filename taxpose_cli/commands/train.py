@@ -43,6 +43,10 @@ def train(
                                                      help="Embedding checkpoint of `taxpose pretrain` for the action."),
     pretrained_anchor: Optional[Path] = typer.Option(None, "--pretrained-anchor",
                                                      help="Embedding checkpoint of `taxpose pretrain` for the anchor."),
+    init: Optional[Path] = typer.Option(None, "--init",
+                                        help="Start from this model's weights (a model.pt, or a shipped or exported "
+                                             "one) with a new optimiser: fine-tuning, or going on from a model whose "
+                                             "run is gone. Its model settings must be the run's."),
     freeze_embedding: bool = typer.Option(False, "--freeze-embedding",
                                           help="Keep the DGCNN embeddings fixed (the 'no fine-tuning' ablation)."),
     method: Method = typer.Option(Method.taxpose, "--method",
@@ -139,7 +143,8 @@ def train(
         metrics = run_training(list(ds), cfg, out, task=task_name, goal_names=goal_names, val_demos=val_demos,
                                resume=resume, device=device, precision=precision, progress=progress,
                                pretrained=pretrained, until=until, patience=patience, select=select,
-                               max_minutes=max_minutes, finish=finish, started=started, report=report)
+                               max_minutes=max_minutes, finish=finish, started=started, report=report,
+                               init=init)
     if not main_process:
         return
     minutes = report["elapsed_s"] / 60
