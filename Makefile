@@ -332,8 +332,8 @@ results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model
 # (whose furniture designs no seen instance has); the reference's one random camera per sample and one
 # labelled goal site per instance and goal (the generator's defaults). TAX-Pose GC at the budget settings
 # below (batch 8, 1024 anchor points instead of 16 and 1800), validated every 100 steps and stopped when
-# PN_PATIENCE validations in a row bring no better one (model.pt: the best), at most PN_MAX_STEPS; its int8
-# copy is the shipped data/models/partnet_gc.pt. A TAX-Pose model per goal on 250 pairs of its goal, the Goal
+# PN_PATIENCE validations in a row bring no better one (model.pt: the best), at most PN_MAX_STEPS, then a
+# second, annealing stage (below) whose int8 copy is the shipped data/models/partnet_gc.pt. A TAX-Pose model per goal on 250 pairs of its goal, the Goal
 # Flow baseline on the goal-conditioned pairs, stopped the same way; E_R / E_t per category and goal in Table
 # 9's averaging. PN_MAX_MINUTES=M caps each training at M wall-clock minutes and makes its best validation
 # final.
@@ -366,6 +366,18 @@ data/partnet/goal_%.h5:
 	taxpose data generate partnet --goal $* -n 250 --seed 0 --workers 2 -o $@
 runs/partnet_gc/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 	$(call pn_train,$<,data/partnet/all_val.h5,runs/partnet_gc)
+# TAX-Pose GC's second stage, the shipped model: the first stage was still improving at its PN_MAX_STEPS cap, so
+# the second starts from the first's int8 copy (--init: a new Adam; the weights it was measured with) and anneals
+# over PN_GC2_STEPS steps, a half cosine from train.lr (1e-4, the first stage's constant rate) to 1e-6, on the same
+# pairs with the same validation and patience. Its start is validated as step 0: model.pt is the first stage's
+# model again if no step does better.
+PN_GC2_STEPS ?= 1000
+runs/partnet_gc/model_int8.pt: runs/partnet_gc/model.pt
+	taxpose export $< -o $@ --weights int8
+runs/partnet_gc2/model.pt: private override PN_MAX_STEPS = $(PN_GC2_STEPS)
+runs/partnet_gc2/model.pt: runs/partnet_gc/model_int8.pt data/partnet/all.h5 data/partnet/all_val.h5
+	$(call pn_train,data/partnet/all.h5,data/partnet/all_val.h5,runs/partnet_gc2,--init $< \
+	--set train.lr_schedule=cosine --set train.min_lr=1e-6)
 runs/partnet_%/model.pt: data/partnet/goal_%.h5 data/partnet/goal_%_val.h5
 	$(call pn_train,$<,data/partnet/goal_$*_val.h5,runs/partnet_$*)
 runs/partnet_goal_flow/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
@@ -448,7 +460,7 @@ results/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_test.h5
 # DAgger round is better than the first, without looking at the test pairs
 results/val/partnet_%.json: runs/partnet_%/model.pt data/partnet/all_val.h5
 	taxpose eval partnet -m $< --data data/partnet/all_val.h5 --seed 0 -o $@
-data/models/partnet_gc.pt: runs/partnet_gc/model.pt
+data/models/partnet_gc.pt: runs/partnet_gc2/model.pt
 	taxpose export $< -o $@ --weights int8
 PN_EVAL = --data data/partnet/all_test.h5 --seed 0
 results/partnet_gc.json: data/models/partnet_gc.pt data/partnet/all_test.h5

@@ -69,10 +69,16 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     per_goal = _one(lines, "taxpose eval partnet", "results/partnet_per_goal.json")
     assert all(f"-m runs/partnet_{g}/model.pt" in per_goal for g in goals)
     _one(lines, "taxpose eval partnet", "-m data/models/partnet_gc.pt")  # the shipped GC model is the measured one
-    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc/model.pt", "data/models/partnet_gc.pt")
+    # the shipped GC model is the second, annealing stage's int8 copy; that stage starts from the first's int8
+    # copy, with its own step cap, and the first keeps PN_MAX_STEPS
+    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc2/model.pt", "data/models/partnet_gc.pt")
+    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc/model.pt", "runs/partnet_gc/model_int8.pt")
+    second = _one(lines, "taxpose train", "-o runs/partnet_gc2 ")
+    assert "--init runs/partnet_gc/model_int8.pt" in second and "train.lr_schedule=cosine" in second
+    assert "train.steps=1000" in second and "train.steps=3000" in _one(lines, "taxpose train", "-o runs/partnet_gc ")
     _one(lines, "taxpose eval partnet", "-m runs/partnet_goal_flow/model.pt")
     # every model stops on validation pairs of the seen instances (never the test ones)
-    for run in ("gc", *goals, "goal_flow", "e2e_bc", "e2e_dagger", "traj_flow"):
+    for run in ("gc", "gc2", *goals, "goal_flow", "e2e_bc", "e2e_dagger", "traj_flow"):
         line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
         assert "--val data/partnet/" in line and "--patience" in line and "_test" not in line
     for stem in ("all_val", *(f"goal_{g}_val" for g in goals)):
