@@ -514,10 +514,16 @@ def test_init_starts_from_a_models_weights_and_keeps_it_unless_a_step_validates_
     last_val = vals(first)[-1]
     start = torch.load(first / "model.pt", weights_only=True)
 
-    moved = tmp_path / "moved"
-    result = invoke("train", tiny_dataset, "-o", moved, *base, *sets("train.steps=4"), "--patience", "5",
-                    "--init", first / "model.pt")
-    assert result.exit_code == 0, result.output
+    def from_init(name, init, steps=4, worsening=False):
+        with monkeypatch.context() as m:
+            if worsening:  # no step validates better than the start
+                worsening_validations(m)
+            result = invoke("train", tiny_dataset, "-o", tmp_path / name, *base, *sets(f"train.steps={steps}"),
+                            "--patience", "5", "--init", init)
+        assert result.exit_code == 0, result.output
+        return tmp_path / name
+
+    moved = from_init("moved", first / "model.pt")
     zero = vals(moved)[0]
     assert zero["step"] == 0 and zero["init"] == {"path": str(first / "model.pt"), "step": 6}
     for k in ("fit_rot_err_deg", "fit_trans_err_m"):
@@ -528,26 +534,16 @@ def test_init_starts_from_a_models_weights_and_keeps_it_unless_a_step_validates_
     assert any(not torch.equal(trained["model"][k], start["model"][k]) for k in start["model"]
                if start["model"][k].is_floating_point())
 
-    with monkeypatch.context() as m:
-        worsening_validations(m)
-        still = tmp_path / "still"
-        result = invoke("train", tiny_dataset, "-o", still, *base, *sets("train.steps=4"), "--patience", "5",
-                        "--init", first / "model.pt")
-        assert result.exit_code == 0, result.output
-        info = json.loads((still / "best.json").read_text())
-        assert info["step"] == 0 and info["init"]["step"] == 6 and info["last_step"] == 4
-        kept = torch.load(still / "model.pt", weights_only=True)
-        assert kept["step"] == 0 and all(torch.equal(kept["model"][k], start["model"][k]) for k in start["model"])
+    still = from_init("still", first / "model.pt", worsening=True)
+    info = json.loads((still / "best.json").read_text())
+    assert info["step"] == 0 and info["init"]["step"] == 6 and info["last_step"] == 4
+    kept = torch.load(still / "model.pt", weights_only=True)
+    assert kept["step"] == 0 and all(torch.equal(kept["model"][k], start["model"][k]) for k in start["model"])
 
     export_model(first / "model.pt", tmp_path / "int8.pt", weights="int8")
     shipped = torch.load(tmp_path / "int8.pt", weights_only=True)
     assert shipped.get("quant")
-    with monkeypatch.context() as m:
-        worsening_validations(m)
-        q = tmp_path / "from_int8"
-        result = invoke("train", tiny_dataset, "-o", q, *base, *sets("train.steps=2"), "--patience", "5",
-                        "--init", tmp_path / "int8.pt")
-        assert result.exit_code == 0, result.output
+    q = from_init("from_int8", tmp_path / "int8.pt", steps=2, worsening=True)
     got, want = torch.load(q / "model.pt", weights_only=True)["model"], model_state(shipped)
     assert all(torch.equal(got[k].float(), want[k]) for k in want)
 
