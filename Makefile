@@ -369,12 +369,15 @@ runs/partnet_gc/model.pt: data/partnet/all.h5 data/partnet/all_val.h5
 # TAX-Pose GC's second stage, the shipped model: the first stage was still improving at its PN_MAX_STEPS cap, so
 # the second starts from the first's int8 copy (--init: a new Adam; the weights it was measured with) and anneals
 # over PN_GC2_STEPS steps, a half cosine from train.lr (1e-4, the first stage's constant rate) to 1e-6, on the same
-# pairs with the same validation and patience. Its start is validated as step 0: model.pt is the first stage's
-# model again if no step does better.
+# pairs with the same validation. Its patience is its number of validations (PN_GC2_STEPS / 100): an annealing
+# stage gains at its end, where its rate is low, so it runs to the end, and model.pt is its best validation. Its
+# start is validated as step 0: model.pt is the first stage's model again if no step does better.
 PN_GC2_STEPS ?= 1000
+PN_GC2_PATIENCE ?= 10
 runs/partnet_gc/model_int8.pt: runs/partnet_gc/model.pt
 	taxpose export $< -o $@ --weights int8
 runs/partnet_gc2/model.pt: private override PN_MAX_STEPS = $(PN_GC2_STEPS)
+runs/partnet_gc2/model.pt: private override PN_PATIENCE = $(PN_GC2_PATIENCE)
 runs/partnet_gc2/model.pt: runs/partnet_gc/model_int8.pt data/partnet/all.h5 data/partnet/all_val.h5
 	$(call pn_train,data/partnet/all.h5,data/partnet/all_val.h5,runs/partnet_gc2,--init $< \
 	--set train.lr_schedule=cosine --set train.min_lr=1e-6)

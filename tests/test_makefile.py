@@ -75,7 +75,9 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc/model.pt", "runs/partnet_gc/model_int8.pt")
     second = _one(lines, "taxpose train", "-o runs/partnet_gc2 ")
     assert "--init runs/partnet_gc/model_int8.pt" in second and "train.lr_schedule=cosine" in second
-    assert "train.steps=1000" in second and "train.steps=3000" in _one(lines, "taxpose train", "-o runs/partnet_gc ")
+    assert "train.steps=1000" in second and "--patience 10" in second  # it runs to the end of its schedule
+    first = _one(lines, "taxpose train", "-o runs/partnet_gc ")  # the first stage keeps PN_MAX_STEPS, PN_PATIENCE
+    assert "train.steps=3000" in first and "--patience 5" in first
     _one(lines, "taxpose eval partnet", "-m runs/partnet_goal_flow/model.pt")
     # every model stops on validation pairs of the seen instances (never the test ones)
     for run in ("gc", "gc2", *goals, "goal_flow", "e2e_bc", "e2e_dagger", "traj_flow"):
