@@ -153,8 +153,9 @@ def train(
     int8 weights dequantized) whose weights a new run starts from, with a new optimiser and step 0: fine-tuning,
     or going on from a model whose run is gone; its model settings and goals must be the run's, and when
     stopping on validation it is validated first, as step 0, so ``model.pt`` is the start again if no step
-    does better (ignored on resume, where the checkpoint has the weights). ``report``, if given, is filled with {"stopped": "steps" |
-    "until" | "patience" | "max_minutes" | "finished", "step", "best_step", "elapsed_s"}.
+    does better (ignored on resume, where the checkpoint has the weights). ``report``, if given, is filled
+    with {"stopped": "steps" | "until" | "patience" | "max_minutes" | "finished", "step", "best_step",
+    "elapsed_s"}.
     """
     t_start = time.perf_counter() if started is None else started
     if patience < 0:
@@ -364,8 +365,8 @@ def train(
             if stopping and stop.best_step is not None:
                 final = load_checkpoint(ckpt_dir / _best_name(stop.best_step), task or None)
                 final = {k: v for k, v in final.items() if k not in ("format", "taxpose_version", "kind")}
-                best = {"step": stop.best_step, **({"init": init_info} if init_info else {}), "select": select, "value": stop.best_value, "until": until,
-                        "met_until": stop.best_met, "metrics": final["metrics"], "elapsed_s": final["elapsed_s"],
+                best = {"step": stop.best_step, **({"init": init_info} if init_info else {}), "select": select,
+                        "value": stop.best_value, "until": until, "met_until": stop.best_met, "metrics": final["metrics"], "elapsed_s": final["elapsed_s"],
                         "stopped": reason, "last_step": step}
                 final.update(best_step=stop.best_step, stopped=reason, last_step=step)
                 with atomic_write(out_dir / "best.json") as tmp:
