@@ -366,8 +366,9 @@ def train(
                 final = load_checkpoint(ckpt_dir / _best_name(stop.best_step), task or None)
                 final = {k: v for k, v in final.items() if k not in ("format", "taxpose_version", "kind")}
                 best = {"step": stop.best_step, **({"init": init_info} if init_info else {}), "select": select,
-                        "value": stop.best_value, "until": until, "met_until": stop.best_met, "metrics": final["metrics"], "elapsed_s": final["elapsed_s"],
-                        "stopped": reason, "last_step": step}
+                        "value": stop.best_value, "until": until, "met_until": stop.best_met,
+                        "metrics": final["metrics"], "elapsed_s": final["elapsed_s"], "stopped": reason,
+                        "last_step": step}
                 final.update(best_step=stop.best_step, stopped=reason, last_step=step)
                 with atomic_write(out_dir / "best.json") as tmp:
                     tmp.write_text(json.dumps(best, indent=1) + "\n")

@@ -71,8 +71,9 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     _one(lines, "taxpose eval partnet", "-m data/models/partnet_gc.pt")  # the shipped GC model is the measured one
     # the shipped GC model is the second, annealing stage's int8 copy; that stage starts from the first's int8
     # copy, with its own step cap, and the first keeps PN_MAX_STEPS
-    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc2/model.pt", "data/models/partnet_gc.pt")
-    assert "--weights int8" in _one(lines, "taxpose export", "runs/partnet_gc/model.pt", "runs/partnet_gc/model_int8.pt")
+    for model, copy in (("runs/partnet_gc2/model.pt", "data/models/partnet_gc.pt"),
+                        ("runs/partnet_gc/model.pt", "runs/partnet_gc/model_int8.pt")):
+        assert "--weights int8" in _one(lines, "taxpose export", model, copy)
     second = _one(lines, "taxpose train", "-o runs/partnet_gc2 ")
     assert "--init runs/partnet_gc/model_int8.pt" in second and "train.lr_schedule=cosine" in second
     assert "train.steps=1000" in second and "--patience 10" in second  # it runs to the end of its schedule
