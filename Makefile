@@ -437,6 +437,14 @@ data/partnet/dagger_e2e_bc_even.h5: runs/partnet_e2e_bc_even/model.pt data/partn
 	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
 runs/partnet_e2e_dagger_even/model.pt: data/partnet/dagger_e2e_bc_even.h5 data/partnet/all_val_even_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_dagger_even,--method e2e-dagger $(PN_STEP_SELECT))
+# Trajectory Flow on the even-turning expert: its first policy on that expert's steps, one round on it relabelled
+# by that expert, and the policy trained on the aggregate
+runs/partnet_traj_flow0_even/model.pt: data/partnet/all_even_steps.h5 data/partnet/all_val_even_steps.h5
+	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow0_even,--method traj-flow $(PN_STEP_SELECT))
+data/partnet/dagger_traj_flow0_even.h5: runs/partnet_traj_flow0_even/model.pt data/partnet/all_even_steps.h5
+	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
+runs/partnet_traj_flow_even/model.pt: data/partnet/dagger_traj_flow0_even.h5 data/partnet/all_val_even_steps.h5
+	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow_even,--method traj-flow $(PN_STEP_SELECT))
 # a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
 # validation pairs): E2E DAgger rolled out, its states relabelled and aggregated with the first round's aggregate,
 # and a policy trained anew on that
