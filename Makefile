@@ -432,17 +432,16 @@ pn_dagger = printf '%s\n' $(pn_expert_shards) | xargs -P $(PN_EXPERT_SHARDS) -I{
 	rm -f $(foreach i,$(pn_expert_shards),$@.shard$(i).h5)
 data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 	$(call pn_dagger,$<,data/partnet/all_steps.h5,planned)
-# E2E DAgger on the even-turning expert: one round on its E2E BC, relabelled by that expert
-data/partnet/dagger_e2e_bc_even.h5: runs/partnet_e2e_bc_even/model.pt data/partnet/all_even_steps.h5
+# a round on a policy of the even-turning expert's steps, relabelled by that expert (the shorter stem wins over
+# the rule above): E2E DAgger's on its E2E BC, Trajectory Flow's on its first policy
+data/partnet/dagger_%_even.h5: runs/partnet_%_even/model.pt data/partnet/all_even_steps.h5
 	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
 runs/partnet_e2e_dagger_even/model.pt: data/partnet/dagger_e2e_bc_even.h5 data/partnet/all_val_even_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_dagger_even,--method e2e-dagger $(PN_STEP_SELECT))
-# Trajectory Flow on the even-turning expert: its first policy on that expert's steps, one round on it relabelled
-# by that expert, and the policy trained on the aggregate
+# Trajectory Flow on the even-turning expert: its first policy on that expert's steps, one round on it, and the
+# policy trained on the aggregate
 runs/partnet_traj_flow0_even/model.pt: data/partnet/all_even_steps.h5 data/partnet/all_val_even_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow0_even,--method traj-flow $(PN_STEP_SELECT))
-data/partnet/dagger_traj_flow0_even.h5: runs/partnet_traj_flow0_even/model.pt data/partnet/all_even_steps.h5
-	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
 runs/partnet_traj_flow_even/model.pt: data/partnet/dagger_traj_flow0_even.h5 data/partnet/all_val_even_steps.h5
 	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow_even,--method traj-flow $(PN_STEP_SELECT))
 # a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
