@@ -334,9 +334,9 @@ results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model
 # below (batch 8, 1024 anchor points instead of 16 and 1800), validated every 100 steps and stopped when
 # PN_PATIENCE validations in a row bring no better one (model.pt: the best), at most PN_MAX_STEPS, then a
 # second, annealing stage (below) whose int8 copy is the shipped data/models/partnet_gc.pt. A TAX-Pose model
-# per goal on 250 pairs of its goal, the Goal Flow baseline on the goal-conditioned pairs, stopped the same way; E_R / E_t per category and goal in Table
-# 9's averaging. PN_MAX_MINUTES=M caps each training at M wall-clock minutes and makes its best validation
-# final.
+# per goal on 250 pairs of its goal, the Goal Flow baseline on the goal-conditioned pairs, stopped the same way;
+# E_R / E_t per category and goal in Table 9's averaging. PN_MAX_MINUTES=M caps each training at M wall-clock
+# minutes and makes its best validation final.
 PN_SET ?= --set train.batch_size=8 --set sample.anchor_points=1024 \
 	--set train.checkpoint_every=100 --set train.val_every=100 --set train.val_samples=16
 PN_PATIENCE ?= 5
