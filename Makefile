@@ -408,17 +408,20 @@ data/partnet/%_steps.h5: data/partnet/%.h5
 data/partnet/%_even_steps.h5: data/partnet/%.h5
 	$(call pn_steps,$<,even)
 runs/partnet_e2e_bc/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_bc,--method e2e-bc $(PN_STEP_SELECT))
+	$(call pn_step_train,e2e-bc)
 # E2E BC on the even-turning expert's steps, chosen on its validation steps (the line under the E2E BC row)
 runs/partnet_e2e_bc_even/model.pt: data/partnet/all_even_steps.h5 data/partnet/all_val_even_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_bc_even,--method e2e-bc $(PN_STEP_SELECT))
+	$(call pn_step_train,e2e-bc)
 runs/partnet_traj_flow0/model.pt: data/partnet/all_steps.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow0,--method traj-flow $(PN_STEP_SELECT))
+	$(call pn_step_train,traj-flow)
 # a step policy's validations are ranked by its steps' translation error: a step turns at most 10 deg, and a
 # degree of error about the centroid moves the points millimetres where the translation's error is centimetres;
 # on a fixed 256 of the ~4900 validation steps (on PN_SET's 16 the mean moved by +-0.5 cm from one validation
 # to the next, as much as 1000 steps of training gained, and patience stopped on that noise)
 PN_STEP_SELECT = --select val_trans_err_m --set train.val_samples=256
+# pn_step_train: the step policy of method $(1) trained on the rule's first prerequisite, validated on its
+# second, in the target's directory
+pn_step_train = $(call pn_train,$<,$(word 2,$^),$(@D),--method $(1) $(PN_STEP_SELECT))
 PN_DAGGER_DEMOS ?= 100
 PN_DAGGER_STATES ?= 8
 # the round rolls out in PN_EXPERT_SHARDS processes too (contiguous blocks of the starts, the first after the
@@ -437,24 +440,24 @@ data/partnet/dagger_%.h5: runs/partnet_%/model.pt data/partnet/all_steps.h5
 data/partnet/dagger_%_even.h5: runs/partnet_%_even/model.pt data/partnet/all_even_steps.h5
 	$(call pn_dagger,$<,data/partnet/all_even_steps.h5,even)
 runs/partnet_e2e_dagger_even/model.pt: data/partnet/dagger_e2e_bc_even.h5 data/partnet/all_val_even_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_e2e_dagger_even,--method e2e-dagger $(PN_STEP_SELECT))
+	$(call pn_step_train,e2e-dagger)
 # Trajectory Flow on the even-turning expert: its first policy on that expert's steps, one round on it, and the
 # policy trained on the aggregate
 runs/partnet_traj_flow0_even/model.pt: data/partnet/all_even_steps.h5 data/partnet/all_val_even_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow0_even,--method traj-flow $(PN_STEP_SELECT))
+	$(call pn_step_train,traj-flow)
 runs/partnet_traj_flow_even/model.pt: data/partnet/dagger_traj_flow0_even.h5 data/partnet/all_val_even_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_even_steps.h5,runs/partnet_traj_flow_even,--method traj-flow $(PN_STEP_SELECT))
+	$(call pn_step_train,traj-flow)
 # a second E2E DAgger round (the line under Table 9's E2E DAgger row; two rounds did better than one on the
 # validation pairs): E2E DAgger rolled out, its states relabelled and aggregated with the first round's aggregate,
 # and a policy trained anew on that
 data/partnet/dagger2_e2e_dagger.h5: runs/partnet_e2e_dagger/model.pt data/partnet/dagger_e2e_bc.h5
 	$(call pn_dagger,$<,data/partnet/dagger_e2e_bc.h5,planned)
 runs/partnet_e2e_dagger2/model.pt: data/partnet/dagger2_e2e_dagger.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger2,--method e2e-dagger $(PN_STEP_SELECT))
+	$(call pn_step_train,e2e-dagger)
 runs/partnet_e2e_dagger/model.pt: data/partnet/dagger_e2e_bc.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_e2e_dagger,--method e2e-dagger $(PN_STEP_SELECT))
+	$(call pn_step_train,e2e-dagger)
 runs/partnet_traj_flow/model.pt: data/partnet/dagger_traj_flow0.h5 data/partnet/all_val_steps.h5
-	$(call pn_train,$<,data/partnet/all_val_steps.h5,runs/partnet_traj_flow,--method traj-flow $(PN_STEP_SELECT))
+	$(call pn_step_train,traj-flow)
 # beside Table 9: the not-moving errors, the step policies' rollout lengths and turns on every 28th test pair,
 # and the expert's turns on the validation steps
 results/partnet_reference.json: $(foreach b,$(PN_BASELINES),runs/partnet_$(b)/model.pt) data/partnet/all_test.h5 \
