@@ -353,8 +353,8 @@ PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
 reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
 	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_e2e_dagger2.json \
-	results/partnet_e2e_bc_even.json results/partnet_e2e_dagger_even.json results/partnet_reference.json \
-	results/partnet_reference_even.json
+	results/partnet_e2e_bc_even.json results/partnet_e2e_dagger_even.json results/partnet_traj_flow_even.json \
+	results/partnet_reference.json results/partnet_reference_even.json
 data/partnet/all.h5:
 	taxpose data generate partnet --goal all -n 1000 --seed 0 --workers 2 -o $@
 data/partnet/all_val.h5:

@@ -96,6 +96,15 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
         line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
         assert f"--method {method}" in line and f"data/partnet/dagger_{first}.h5" in line
         _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
+    # ... and the same two on the even-turning expert: its steps, its relabelling, its own first policies
+    _one(lines, "taxpose data trajectories", "--turn even", "-o data/partnet/all_even_steps.h5")
+    for method, first in (("e2e-dagger", "e2e_bc_even"), ("traj-flow", "traj_flow0_even")):
+        agg = _one(lines, "taxpose data dagger", f"-m runs/partnet_{first}/model.pt")
+        assert "--steps data/partnet/all_even_steps.h5" in agg and "--turn even" in agg
+        run = method.replace("-", "_") + "_even"
+        line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
+        assert f"--method {method}" in line and f"dagger_{first}.h5" in line and "all_val_even_steps" in line
+        _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
 
 
 def _parse(line: str) -> None:
