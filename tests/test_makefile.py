@@ -86,25 +86,20 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
         assert "--val data/partnet/" in line and "--patience" in line and "_test" not in line
     for stem in ("all_val", *(f"goal_{g}_val" for g in goals)):
         assert "--split test" not in _one(lines, "taxpose data generate partnet", f"-o data/partnet/{stem}.h5")
-    # the end-to-end baselines: expert steps, one DAgger round for DAgger and Trajectory Flow
-    _one(lines, "taxpose data trajectories", "data/partnet/all.h5 ", "-o data/partnet/all_steps.h5")
+    # the end-to-end baselines: expert steps, one DAgger round for DAgger and Trajectory Flow, on the planned
+    # expert and on the even-turning one (its steps, its relabelling, its own first policies, its validation steps)
     assert "--method e2e-bc" in _one(lines, "taxpose train", "data/partnet/all_steps.h5", "-o runs/partnet_e2e_bc ")
-    for method, first in (("e2e-dagger", "e2e_bc"), ("traj-flow", "traj_flow0")):
-        agg = _one(lines, "taxpose data dagger", f"-m runs/partnet_{first}/model.pt")
-        assert "--steps data/partnet/all_steps.h5" in agg
-        run = method.replace("-", "_")
-        line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
-        assert f"--method {method}" in line and f"data/partnet/dagger_{first}.h5" in line
-        _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
-    # ... and the same two on the even-turning expert: its steps, its relabelling, its own first policies
-    _one(lines, "taxpose data trajectories", "--turn even", "-o data/partnet/all_even_steps.h5")
-    for method, first in (("e2e-dagger", "e2e_bc_even"), ("traj-flow", "traj_flow0_even")):
-        agg = _one(lines, "taxpose data dagger", f"-m runs/partnet_{first}/model.pt")
-        assert "--steps data/partnet/all_even_steps.h5" in agg and "--turn even" in agg
-        run = method.replace("-", "_") + "_even"
-        line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
-        assert f"--method {method}" in line and f"dagger_{first}.h5" in line and "all_val_even_steps" in line
-        _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
+    for expert, turn in (("", "planned"), ("_even", "even")):
+        _one(lines, "taxpose data trajectories", "data/partnet/all.h5 ", f"--turn {turn} ",
+             f"-o data/partnet/all{expert}_steps.h5")
+        for method, first in (("e2e-dagger", "e2e_bc"), ("traj-flow", "traj_flow0")):
+            agg = _one(lines, "taxpose data dagger", f"-m runs/partnet_{first}{expert}/model.pt")
+            assert f"--steps data/partnet/all{expert}_steps.h5" in agg and f"--turn {turn} " in agg
+            run = method.replace("-", "_") + expert
+            line = _one(lines, "taxpose train", f"-o runs/partnet_{run} ")
+            assert f"--method {method}" in line and f"data/partnet/dagger_{first}{expert}.h5" in line
+            assert f"--val data/partnet/all_val{expert}_steps.h5" in line
+            _one(lines, "taxpose eval partnet", f"-m runs/partnet_{run}/model.pt")
 
 
 def _parse(line: str) -> None:
