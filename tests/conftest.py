@@ -72,6 +72,14 @@ def tiny_dataset(tmp_path):
     return path
 
 
+@pytest.fixture
+def ndf_objects(tmp_path_factory, monkeypatch):
+    """The NDF plugin's object library built once per test process, in its temporary folder, not the user's cache."""
+    path = tmp_path_factory.getbasetemp() / "ndf-objects"
+    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(path))
+    return path
+
+
 # Settings of an untrained tiny TAX-Pose checkpoint for plugin tests (dotted, as `--set` takes them).
 TINY_MODEL = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 

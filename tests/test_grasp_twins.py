@@ -167,12 +167,11 @@ def test_a_spin_is_chosen_when_the_prediction_is_out_of_reach(robot):
     assert np.allclose(chosen, grasp_twins(H, axis)[rec["chosen"]][2])
 
 
-def _one_bottle_trial(monkeypatch, tmp_path_factory, **extra) -> tuple[dict, dict]:
+def _one_bottle_trial(monkeypatch, **extra) -> tuple[dict, dict]:
     """Trial 0 of the arbitrary bottle through the evaluation hook, the oracle's poses as the prediction, no
     executed place: (the trial's record, {the oracle's grasp motion, the object's and the hand's start poses})."""
     import taxpose_ndf.evaluate as E
 
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
     settings = {"object": "bottle", "pose": "arbitrary", "trials": 1, "seed": 0, "grasp_model": None,
                 "place_model": None, "workers": 1, "render": None, "objects": None, "width": 320, "height": 240,
                 "device": "cpu", "precision": "fp32", "oracle": True, "executed": False, "grasp_twins": True,
@@ -194,10 +193,11 @@ def _one_bottle_trial(monkeypatch, tmp_path_factory, **extra) -> tuple[dict, dic
     return rec, seen
 
 
-def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen_twin(tmp_path_factory, monkeypatch):
+@pytest.mark.usefixtures("ndf_objects")
+def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen_twin(monkeypatch):
     import taxpose_ndf.evaluate as E
 
-    rec, seen = _one_bottle_trial(monkeypatch, tmp_path_factory)
+    rec, seen = _one_bottle_trial(monkeypatch)
     twin = rec["grasp_twin"]
     assert "grasp_axis_refused" not in rec and twin["axis"]["residual"] < AXIS_RESIDUAL
     up = seen["T_obj"][:3, 2]  # the bottle's own up axis, which the fit never sees
@@ -215,11 +215,12 @@ def test_the_evaluation_fits_the_bottles_axis_to_its_cloud_and_grasps_the_chosen
     np.testing.assert_array_equal(E.replay_poses(rec)[0], seen["T_grasp"])
 
 
-def test_a_kept_prediction_is_grasped_to_the_bit(tmp_path_factory, monkeypatch):
+@pytest.mark.usefixtures("ndf_objects")
+def test_a_kept_prediction_is_grasped_to_the_bit(monkeypatch):
     # the chooser keeps the prediction; the evaluation must grasp the prediction's own motion, not one recomputed
     # from the hand pose (H·H0⁻¹ is ~1e-16 off, and the grasp's physics tells that apart)
     import taxpose_ndf.execute as X
 
     monkeypatch.setattr(X, "choose_grasp_twin", lambda arm, H, *a, **k: (H @ HAND_FLIP @ HAND_FLIP, {"chosen": 0}))
-    rec, seen = _one_bottle_trial(monkeypatch, tmp_path_factory, grasp_spins=0)
+    rec, seen = _one_bottle_trial(monkeypatch, grasp_spins=0)
     assert np.array(rec["T_grasp"]).tobytes() == seen["T_grasp"].tobytes()

@@ -18,9 +18,7 @@ from taxpose_ndf.scene import CLOUD_POINTS, Scene
 W, H = 320, 240  # small cameras: fast tests
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 @pytest.fixture(scope="module")

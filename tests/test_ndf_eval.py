@@ -13,22 +13,19 @@ from typer.testing import CliRunner
 
 import taxpose_ndf
 import taxpose_ndf.evaluate as E
-from conftest import untrained_checkpoint
+from conftest import TINY_MODEL, untrained_checkpoint
 
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 SMALL = ["--image-size", "320x240"]
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """Untrained tiny checkpoints for the mug tasks (and one of another task)."""
     folder = tmp_path_factory.mktemp("models")
-    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
+    return {task: untrained_checkpoint(folder / f"{task}.pt", task)
             for task in ("ndf.mug_grasp", "ndf.mug_place", "ndf.bowl_place")}
 
 
@@ -153,7 +150,8 @@ def test_generate_train_eval_end_to_end(models, tmp_path):
     assert result.exit_code == 0, result.output
     register(taxpose_ndf.plugin)
     try:
-        sets = [f"{k}={v}" for k, v in TINY.items()] + ["train.steps=2", "train.batch_size=2", "train.val_samples=2"]
+        sets = [f"{k}={v}" for k, v in TINY_MODEL.items()]
+        sets += ["train.steps=2", "train.batch_size=2", "train.val_samples=2"]
         result = CliRunner().invoke(taxpose_app, ["train", str(data), "-o", str(tmp_path / "run"),
                                                   *[a for s in sets for a in ("--set", s)]])
         assert result.exit_code == 0, result.output

@@ -21,9 +21,7 @@ SMALL = ["--image-size", "320x240"]
 TELEPORT_KEYS = ("grasp", "lift", "place", "place_strict", "penetration", "place_kind", "outcome", "T_place")
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 def _settings(category="mug", executed=True):

@@ -7,16 +7,13 @@ import pytest
 import taxpose_ndf.evaluate as E
 from conftest import untrained_checkpoint
 
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 def test_model_seed_changes_the_subsets_not_the_trial(tmp_path):
-    models = {t: untrained_checkpoint(tmp_path / f"{t}.pt", t, overrides=TINY) for t in ("ndf.mug_grasp", "ndf.mug_place")}
+    models = {t: untrained_checkpoint(tmp_path / f"{t}.pt", t) for t in ("ndf.mug_grasp", "ndf.mug_place")}
     base = {"object": "mug", "pose": "upright", "trials": 1, "seed": 2, "grasp_model": str(models["ndf.mug_grasp"]),
             "place_model": str(models["ndf.mug_place"]), "workers": 1, "render": None, "objects": None,
             "width": 320, "height": 240, "device": "cpu", "precision": "fp32"}

@@ -16,9 +16,7 @@ from taxpose_ndf.shapes import (BOTTLE_SHOULDERS, CORNER, CORNERS, GRIPPER_OPENI
                                 VAL_GAP, in_split)
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 def _all(category):

@@ -20,9 +20,7 @@ from taxpose_ndf.scene import TABLE_TOP, Scene
 SMALL = ["--image-size", "320x240"]
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 # -- arbitrary starts --------------------------------------------------------------------------------------

@@ -9,18 +9,15 @@ from typer.testing import CliRunner
 import taxpose_ndf.evaluate as E
 from conftest import untrained_checkpoint
 
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 
 
-@pytest.fixture(autouse=True)
-def _objects_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
+pytestmark = pytest.mark.usefixtures("ndf_objects")
 
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
-    return {task: untrained_checkpoint(folder / f"{task}.pt", task, overrides=TINY)
+    return {task: untrained_checkpoint(folder / f"{task}.pt", task)
             for task in ("ndf.mug_grasp", "ndf.mug_place")}
 
 

@@ -17,7 +17,6 @@ from taxpose_cli.plugins import register, unregister
 from taxpose_partnet.evaluate import aggregate
 
 GOALS = ["in", "on", "left", "right"]
-TINY = {"model.emb_dims": 32, "model.ff_dims": 64, "model.k": 8, "sample.num_points": 96}
 
 
 @pytest.fixture
@@ -101,7 +100,7 @@ def test_the_table_names_the_instances_it_scores():
 def _taxpose_checkpoint(path, task="partnet.in", goal_names=()):
     from conftest import untrained_checkpoint
 
-    return untrained_checkpoint(path, task, goal_names, overrides=TINY)
+    return untrained_checkpoint(path, task, goal_names)
 
 
 def _pairs(path, rng):

@@ -42,12 +42,12 @@ def test_shipped_models_fit_the_size_budget_and_load_for_their_tasks():
                    if v.is_floating_point() and k not in quantized)
 
 
-def test_the_shipped_place_model_puts_a_moved_unseen_mug_back_on_the_peg(tmp_path_factory, monkeypatch):
+@pytest.mark.usefixtures("ndf_objects")
+def test_the_shipped_place_model_puts_a_moved_unseen_mug_back_on_the_peg():
     from taxpose_ndf.demos import demo_seed, make_demo
     from taxpose_ndf.objects import ObjectLibrary
     from taxpose_ndf.scene import Scene
 
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
     scene = Scene("rack", 320, 240)
     try:
         demo, why = None, ""

@@ -392,9 +392,9 @@ def test_the_ndf_grasp_tasks_default_to_the_flip_and_the_sampler_gives_T_alpha()
     assert torch.allclose(b.T_gt.double(), se3.invert(b.T_alpha), atol=1e-5)
 
 
+@pytest.mark.usefixtures("ndf_objects")
 @pytest.mark.parametrize("obj, anchor", [("mug", "rack"), ("bottle", "slab")])
-def test_the_grasp_demos_gripper_cloud_is_its_own_twin_under_the_tasks_flip(obj, anchor, tmp_path_factory,
-                                                                             monkeypatch):
+def test_the_grasp_demos_gripper_cloud_is_its_own_twin_under_the_tasks_flip(obj, anchor):
     """The axis of each grasp task's train.val_symmetry is the hand's approach axis in its demos: the gripper's
     cloud (centred) turned 180° about it lies on itself, closer than turned about either other axis."""
     import numpy as np
@@ -405,7 +405,6 @@ def test_the_grasp_demos_gripper_cloud_is_its_own_twin_under_the_tasks_flip(obj,
     from taxpose_ndf.objects import ObjectLibrary
     from taxpose_ndf.scene import Scene
 
-    monkeypatch.setenv("TAXPOSE_NDF_OBJECTS", str(tmp_path_factory.getbasetemp() / "ndf-objects"))
     scene = Scene(anchor, 320, 240)
     try:
         demo = next(d for a in range(5) for d, _ in [make_demo(scene, ObjectLibrary(obj), "grasp",
