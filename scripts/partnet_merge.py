@@ -14,12 +14,19 @@ import argparse
 import json
 from pathlib import Path
 
-from taxpose_cli.errors import atomic_write
+from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_partnet.evaluate import aggregate
 
 
 def merge(sources: dict[str, Path]) -> dict:
-    loaded = {g: json.loads(Path(f).read_text()) for g, f in sources.items()}
+    loaded = {}
+    for goal, f in sources.items():
+        try:
+            loaded[goal] = json.loads(Path(f).read_text())
+            if not isinstance(loaded[goal], dict) or not {"results", "data"} <= loaded[goal].keys():
+                raise ValueError("no results or data field")
+        except (OSError, ValueError) as err:
+            raise SystemExit(f"error: {f}: not a `taxpose eval partnet` result ({err})") from None
     datas = {r["data"] for r in loaded.values()}
     if len(datas) != 1:
         raise SystemExit(f"error: the files score different data: {', '.join(sorted(datas))}")
@@ -52,8 +59,11 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"error: {s!r}: expected GOAL=FILE, each goal once")
         sources[goal] = Path(file)
     out = merge(sources)
-    with atomic_write(args.out) as tmp:
-        tmp.write_text(json.dumps(out, indent=1))
+    try:
+        with atomic_write(args.out) as tmp:
+            tmp.write_text(json.dumps(out, indent=1))
+    except TaxposeError as err:
+        raise SystemExit(f"error: {err}") from None
     print(f"{args.out}: {out['pairs']} pairs, average {out['average']['rot_err_deg']:.2f}° / "
           f"{out['average']['trans_err_m']:.3f} m")
 

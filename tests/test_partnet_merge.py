@@ -58,4 +58,6 @@ def test_files_that_score_other_pairs_or_lack_the_goal_are_refused(tmp_path):
         partnet_merge.main(["in=" + str(a), "left=" + str(a), "-o", str(tmp_path / "m.json")])
     with pytest.raises(SystemExit, match="each goal once"):
         partnet_merge.main(["in=" + str(a), "in=" + str(a), "-o", str(tmp_path / "m.json")])
+    with pytest.raises(SystemExit, match="missing.json: not a `taxpose eval partnet` result"):
+        partnet_merge.main(["in=" + str(a), "on=" + str(tmp_path / "missing.json"), "-o", str(tmp_path / "m.json")])
     assert not (tmp_path / "m.json").exists()
