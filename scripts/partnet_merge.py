@@ -17,14 +17,17 @@ from pathlib import Path
 from taxpose_cli.errors import TaxposeError, atomic_write
 from taxpose_partnet.evaluate import aggregate
 
+FIELDS = {"results", "data", "seed", "metrics", "averaging"}  # what the merge reads of each file
+
 
 def merge(sources: dict[str, Path]) -> dict:
     loaded = {}
     for goal, f in sources.items():
         try:
             loaded[goal] = json.loads(Path(f).read_text())
-            if not isinstance(loaded[goal], dict) or not {"results", "data"} <= loaded[goal].keys():
-                raise ValueError("no results or data field")
+            missing = FIELDS - loaded[goal].keys() if isinstance(loaded[goal], dict) else FIELDS
+            if missing:
+                raise ValueError(f"no {', '.join(sorted(missing))} field")
         except (OSError, ValueError) as err:
             raise SystemExit(f"error: {f}: not a `taxpose eval partnet` result ({err})") from None
     datas = {r["data"] for r in loaded.values()}
