@@ -483,11 +483,10 @@ results/partnet_goal_flow.json: runs/partnet_goal_flow/model.pt data/partnet/all
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 results/partnet_per_goal.json: $(foreach g,$(PN_GOALS),runs/partnet_$(g)/model.pt) data/partnet/all_test.h5
 	taxpose eval partnet $(foreach g,$(PN_GOALS),-m runs/partnet_$(g)/model.pt) $(PN_EVAL) -o $@
-# the in and right models evaluated apart (results/partnet_<goal>.json, trained longer in session 30) with the
-# on and left records of the four-model evaluation: one Table 9 result
-results/partnet_per_goal_mixed.json: results/partnet_in.json results/partnet_right.json results/partnet_per_goal.json
-	$(PYTHON) scripts/partnet_merge.py in=results/partnet_in.json right=results/partnet_right.json \
-	on=results/partnet_per_goal.json left=results/partnet_per_goal.json -o $@
+# the four per-goal models trained 128 min (sessions 30 and 31; `make runs/partnet_<goal>/model.pt
+# PN_MAX_MINUTES=128`), each evaluated apart (results/partnet_<goal>.json), merged into one Table 9 result
+results/partnet_per_goal_128min.json: $(foreach g,$(PN_GOALS),results/partnet_$(g).json)
+	$(PYTHON) scripts/partnet_merge.py $(foreach g,$(PN_GOALS),$(g)=results/partnet_$(g).json) -o $@
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

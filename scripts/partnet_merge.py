@@ -1,7 +1,7 @@
 """Merge per-goal `taxpose eval partnet` results measured apart into one Table 9 result.
 
-    python scripts/partnet_merge.py in=results/partnet_in.json right=results/partnet_right.json \
-        on=results/partnet_per_goal.json left=results/partnet_per_goal.json -o results/partnet_per_goal_mixed.json
+    python scripts/partnet_merge.py in=results/partnet_in.json on=results/partnet_on.json \
+        left=results/partnet_left.json right=results/partnet_right.json -o results/partnet_per_goal_128min.json
 
 Each GOAL=FILE takes that goal's per-pair records from FILE; the records are aggregated as `taxpose eval
 partnet` does (taxpose_partnet.evaluate.aggregate). Every file must score the same test pairs (the same data
