@@ -351,7 +351,8 @@ pn_train = taxpose train $(1) --val $(2) -o $(3) $(PN_SET) $(4) $(PN_STOP) $(cal
 	$(PN_STOP) --resume --finish),)
 PN_GOALS = in on left right
 PN_BASELINES = e2e_bc e2e_dagger traj_flow
-reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_goal_flow.json \
+reproduce-partnet: results/partnet_gc.json results/partnet_per_goal.json results/partnet_per_goal_128min.json \
+	results/partnet_goal_flow.json \
 	$(foreach b,$(PN_BASELINES),results/partnet_$(b).json) results/partnet_e2e_dagger2.json \
 	results/partnet_e2e_bc_even.json results/partnet_e2e_dagger_even.json results/partnet_traj_flow_even.json \
 	results/partnet_reference.json results/partnet_reference_even.json
