@@ -482,6 +482,8 @@ results/partnet_gc.json: data/models/partnet_gc.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
 results/partnet_goal_flow.json: runs/partnet_goal_flow/model.pt data/partnet/all_test.h5
 	taxpose eval partnet -m $< $(PN_EVAL) -o $@
+# the four per-goal models evaluated together: the same records as the merge below of the same runs (the
+# committed file is Table 9's 30-minute per-goal row, made with PN_MAX_MINUTES=30)
 results/partnet_per_goal.json: $(foreach g,$(PN_GOALS),runs/partnet_$(g)/model.pt) data/partnet/all_test.h5
 	taxpose eval partnet $(foreach g,$(PN_GOALS),-m runs/partnet_$(g)/model.pt) $(PN_EVAL) -o $@
 # the four per-goal models trained 128 min (sessions 30 and 31; `make runs/partnet_<goal>/model.pt

@@ -30,9 +30,10 @@ def merge(sources: dict[str, Path]) -> dict:
                 raise ValueError(f"no {', '.join(sorted(missing))} field")
         except (OSError, ValueError) as err:
             raise SystemExit(f"error: {f}: not a `taxpose eval partnet` result ({err})") from None
-    datas = {r["data"] for r in loaded.values()}
-    if len(datas) != 1:
-        raise SystemExit(f"error: the files score different data: {', '.join(sorted(datas))}")
+    for field in ("data", "seed"):  # the same pairs, scored with the same evaluation seed
+        values = {str(r[field]) for r in loaded.values()}
+        if len(values) != 1:
+            raise SystemExit(f"error: the files differ in {field}: {', '.join(sorted(values))}")
     records, pair_at = [], {}
     for goal, res in loaded.items():
         mine = [r for r in res["results"] if r["goal"] == goal]

@@ -68,6 +68,10 @@ def test_reproduce_partnet_trains_each_method_and_evaluates_per_goal_models_toge
     assert "--method goal-flow" in _one(lines, "taxpose train", "-o runs/partnet_goal_flow ")
     per_goal = _one(lines, "taxpose eval partnet", "results/partnet_per_goal.json")
     assert all(f"-m runs/partnet_{g}/model.pt" in per_goal for g in goals)
+    merge = _one(lines, "scripts/partnet_merge.py", "-o results/partnet_per_goal_128min.json")
+    for g in goals:  # the per-goal row: each goal's model evaluated apart, then merged
+        _one(lines, "taxpose eval partnet", f"-m runs/partnet_{g}/model.pt ", f"-o results/partnet_{g}.json")
+        assert f"{g}=results/partnet_{g}.json" in merge
     _one(lines, "taxpose eval partnet", "-m data/models/partnet_gc.pt")  # the shipped GC model is the measured one
     # the shipped GC model is the second, annealing stage's int8 copy; that stage starts from the first's int8
     # copy, with its own step cap, and the first keeps PN_MAX_STEPS

@@ -25,8 +25,8 @@ def _records(rng, goals, n=12):
              "trans_err_m": float(rng.uniform(0, 0.5)), "transform": np.eye(4).tolist()} for i in range(n)]
 
 
-def _write(path, records):
-    path.write_text(json.dumps({"seed": 0, "data": "test.h5", "metrics": {}, "averaging": "",
+def _write(path, records, seed=0):
+    path.write_text(json.dumps({"seed": seed, "data": "test.h5", "metrics": {}, "averaging": "",
                                 **aggregate(records), "results": records}))
     return path
 
@@ -54,6 +54,9 @@ def test_files_that_score_other_pairs_or_lack_the_goal_are_refused(tmp_path):
     moved = _write(tmp_path / "b.json", [{**r, "anchor_id": "oven/99"} if r["index"] == 3 else r for r in base])
     with pytest.raises(SystemExit, match="pair 3"):
         partnet_merge.main(["in=" + str(a), "on=" + str(moved), "-o", str(tmp_path / "m.json")])
+    with pytest.raises(SystemExit, match="differ in seed: 0, 1"):
+        partnet_merge.main(["in=" + str(a), "on=" + str(_write(tmp_path / "s.json", base, seed=1)),
+                            "-o", str(tmp_path / "m.json")])
     with pytest.raises(SystemExit, match="no pair of the goal 'left'"):
         partnet_merge.main(["in=" + str(a), "left=" + str(a), "-o", str(tmp_path / "m.json")])
     with pytest.raises(SystemExit, match="each goal once"):
