@@ -146,6 +146,7 @@ def train(
     ``patience`` (validations without improvement of ``select``, 0 = off) end the run early; with either,
     ``model.pt`` is the best validation's weights (``best.json`` names its step). ``max_minutes`` (0 = off)
     ends this invocation at a wall-clock budget with a checkpoint and no ``model.pt``: ``resume`` continues.
+    A resume that trains further removes the run's earlier ``model.pt`` and ``best.json``, final no more.
     ``finish`` (with ``resume``) trains no further: it writes ``model.pt`` from the run as it stands (the best
     validation's when stopping on validation), e.g. to make a budget-stopped or killed run final.
     ``started``: the ``time.perf_counter()`` the run's clock starts from (default: now); every metrics line
@@ -304,6 +305,11 @@ def train(
     t_last, steps_since = time.perf_counter(), 0
     # the batches in a background thread (train.prefetch); if the loop raises, the idle thread ends with `feed`
     end_step = start_step if finish else cfg.train.steps
+    if dist.main and state is not None and start_step < end_step:
+        # a resumed run that trains on: the model.pt and best.json of an earlier end of it are final no more.
+        # This run writes its own when it ends; a budget stop or a kill leaves none (`--resume --finish` makes it)
+        for stale in (out_dir / "model.pt", out_dir / "best.json"):
+            stale.unlink(missing_ok=True)
     feed = Prefetcher(sampler, cfg.train.batch_size, cfg.train.prefetch and start_step < end_step)
     for step in range(start_step + 1, end_step + 1):
         if scheduled:

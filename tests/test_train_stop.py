@@ -291,6 +291,35 @@ def test_finish_makes_a_budget_stopped_run_final_from_its_best_validation(tmp_pa
     assert result.exit_code != 0 and "--finish" in result.output and "--resume" in result.output
 
 
+def test_resume_that_trains_on_retires_the_earlier_model(tmp_path, tiny_dataset):
+    """A finished run resumed for more steps: its model.pt and best.json are final no more. A budget stop of the
+    resumed run leaves neither, so `test -f model.pt` (the Makefile's) still tells whether the run is final, and
+    --resume --finish makes them from the whole run's best validation."""
+    from taxpose_cli import training
+
+    stop = ["--patience", "50"]
+    first, more = (sets(*TINY, "train.val_every=1", "train.checkpoint_every=100", f"train.steps={n}") for n in (4, 12))
+    run = tmp_path / "r"
+    result = invoke("train", tiny_dataset, "-o", run, *first, *stop)
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "best.json").read_text())["last_step"] == 4
+    with pytest.MonkeyPatch.context() as clock_patch:
+        clock_patch.setattr(training.time, "perf_counter", ticking_clock())
+        result = invoke("train", tiny_dataset, "-o", run, *more, *stop, "--resume", "--max-minutes", "3")
+    assert result.exit_code == 0, result.output
+    assert "budget" in " ".join(result.output.split())
+    assert not (run / "model.pt").exists() and not (run / "best.json").exists()
+    stopped = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["step"]
+    assert 4 < stopped < 12
+    result = invoke("train", tiny_dataset, "-o", run, *more, *stop, "--resume", "--finish")
+    assert result.exit_code == 0, result.output
+    info = json.loads((run / "best.json").read_text())
+    rot = [r["fit_rot_err_deg"] for r in vals(run)]
+    assert len(rot) == stopped and info["step"] == min(range(stopped), key=lambda i: (rot[i], i)) + 1
+    assert info["last_step"] == stopped and info["stopped"] == "finished"
+    assert torch.load(run / "model.pt", weights_only=True)["step"] == info["step"]
+
+
 def test_bad_max_minutes():
     result = invoke("train", "nothing.h5", "-o", "x", "--max-minutes", "-1")
     assert result.exit_code == 2 and "--max-minutes" in result.output
