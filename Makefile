@@ -312,7 +312,7 @@ results/ablations/full_here.json results/ablations/full_here_bf16.json: results/
 # (runs/mug_grasp: the NDF recipe's 1500 steps, pretrained gripper and mug embeddings) only in its settings,
 # evaluated with the same row's place model (`<row>_both.json`: Grasp, Place and Overall all ablated).
 # ABL_GRASP_ROWS are the rows run so far; `make results/ablations/<row>_both.json` runs any other.
-ABL_GRASP_ROWS ?= emb16 mlp
+ABL_GRASP_ROWS ?= emb16 mlp frozen
 ABL_GRASP_PRE = --pretrained-action data/emb/gripper$(1).pt --pretrained-anchor data/emb/mug$(1).pt
 ABL_GRASP_PRE_emb16 = $(call ABL_GRASP_PRE,_16)
 runs/abl_emb16_grasp/model.pt: data/emb/gripper_16.pt data/emb/mug_16.pt
