@@ -73,24 +73,33 @@ def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | N
     from matplotlib.figure import Figure
     from matplotlib.ticker import FormatStrFormatter
 
-    fig = Figure(figsize=(10.0, 4.0), dpi=100)
+    from matplotlib import colormaps
+
+    # past ten runs the default cycle repeats its colours: take them from tab20, and give the legend its own column
+    many = len(runs) > 10
+    colours = colormaps["tab20" if many else "tab10"].colors
+    fig = Figure(figsize=(13.0 if many else 10.0, 4.0), dpi=100)
     FigureCanvasAgg(fig)
     for i, (key, label, scale) in enumerate(METRICS):
         ax = fig.add_subplot(1, len(METRICS), i + 1)
-        for name, curves in runs.items():
+        for j, (name, curves) in enumerate(runs.items()):
             steps = sorted(curves[key])
             xs = [curves[ELAPSED][s] / 60 for s in steps] if x == "time" else steps
-            ax.plot(xs, [curves[key][s] * scale for s in steps], marker="o", markersize=3, label=name)
+            ax.plot(xs, [curves[key][s] * scale for s in steps], marker="o", markersize=3, label=name,
+                    color=colours[j % len(colours)])
         ax.set_xlabel("wall-clock minutes since the run started" if x == "time" else "training step")
         ax.set_ylabel(label)
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
         ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+        if not many:
+            ax.legend()
+    if many:
+        fig.legend(*ax.get_legend_handles_labels(), loc="center right", fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.0, 0.84, 1.0) if many else None)
     with atomic_write(out) as tmp:
         fig.savefig(tmp, format="png")
 

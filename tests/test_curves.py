@@ -73,3 +73,25 @@ def test_time_axis_draws_error_against_minutes_of_several_runs(tmp_path, capsys,
     _run(tmp_path / "noclock", [(250, 90.0, 0.3)])
     assert curves.main([f"a={tmp_path / 'noclock'}", "--x", "time", "-o", str(tmp_path / "u.png")]) == 2
     assert "lack elapsed_s" in capsys.readouterr().err
+
+
+def test_more_runs_than_ten_get_distinct_colours_and_one_legend_beside(tmp_path, monkeypatch):
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    names = [f"r{i}" for i in range(12)]
+    for i, name in enumerate(names):
+        _run(tmp_path / name, [(250, 90.0 - i, 0.3), (500, 20.0 + i, 0.05)])
+    colours, legends = {}, []
+    orig_plot, orig_fig_legend, orig_ax_legend = Axes.plot, Figure.legend, Axes.legend
+    monkeypatch.setattr(Axes, "plot", lambda self, xs, ys, **k: colours.setdefault(k["label"], k["color"])
+                        and orig_plot(self, xs, ys, **k))
+    monkeypatch.setattr(Figure, "legend",
+                        lambda self, *a, **k: legends.append("figure") or orig_fig_legend(self, *a, **k))
+    monkeypatch.setattr(Axes, "legend",
+                        lambda self, *a, **k: legends.append("axes") or orig_ax_legend(self, *a, **k))
+    assert curves.main([f"{n}={tmp_path / n}" for n in names] + ["-o", str(tmp_path / "m.png")]) == 0
+    assert sorted(colours) == sorted(names) and len(set(colours.values())) == 12  # tab10 would repeat two
+    assert legends == ["figure"]  # one legend for both panels, in its own column
+    png = (tmp_path / "m.png").read_bytes()
+    assert int.from_bytes(png[16:20], "big") == 1300  # the wider figure: 13 in at 100 dpi
