@@ -69,11 +69,10 @@ def check_time_axis(runs: dict[str, dict[str, dict[int, float]]], paths: dict[st
 
 
 def draw(runs: dict[str, dict[str, dict[int, float]]], out: Path, title: str | None = None, x: str = "step") -> None:
+    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import FormatStrFormatter
-
-    from matplotlib import colormaps
 
     # past ten runs the default cycle repeats its colours: take them from tab20, and give the legend its own column
     many = len(runs) > 10
