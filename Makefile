@@ -290,7 +290,8 @@ ABL_PRE_nocons = $(call ABL_PRE,)
 ABL_PRE_scaled = $(call ABL_PRE,)
 ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
 reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) \
-	$(foreach a,$(ABL_GRASP_ROWS),results/ablations/$(a)_both.json) results/ablations/curves.png
+	$(foreach a,$(ABL_GRASP_ROWS),results/ablations/$(a)_both.json) \
+	$(foreach a,$(ABL_GRASP_ONLY),results/ablations/$(a)_grasp.json) results/ablations/curves.png
 data/emb/%_16.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.emb_dims=16 \
 	--set train.steps=$(if $(filter mug,$*),1000,500)
@@ -312,7 +313,7 @@ results/ablations/full_here.json results/ablations/full_here_bf16.json: results/
 # (runs/mug_grasp: the NDF recipe's 1500 steps, pretrained gripper and mug embeddings) only in its settings,
 # evaluated with the same row's place model (`<row>_both.json`: Grasp, Place and Overall all ablated).
 # ABL_GRASP_ROWS are the rows run so far; `make results/ablations/<row>_both.json` runs any other.
-ABL_GRASP_ROWS ?= emb16 mlp frozen
+ABL_GRASP_ROWS ?= emb16 mlp frozen nodisp
 ABL_GRASP_PRE = --pretrained-action data/emb/gripper$(1).pt --pretrained-anchor data/emb/mug$(1).pt
 ABL_GRASP_PRE_emb16 = $(call ABL_GRASP_PRE,_16)
 runs/abl_emb16_grasp/model.pt: data/emb/gripper_16.pt data/emb/mug_16.pt
@@ -323,6 +324,12 @@ runs/abl_%_grasp/model.pt: data/ndf/mug_grasp.h5 data/ndf/mug_grasp_val.h5 data/
 results/ablations/%_both.json: runs/abl_%_grasp/model.pt runs/abl_%_place/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
 	--grasp-model $< --place-model runs/abl_$*_place/model.pt -o $@
+# `<row>_grasp.json`: the grasp row alone, placed by the shipped place model (as a place row is grasped by the
+# shipped grasp model); ABL_GRASP_ONLY are the rows measured so
+ABL_GRASP_ONLY ?= dot
+results/ablations/%_grasp.json: runs/abl_%_grasp/model.pt
+	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
+	--grasp-model $< --place-model data/models/ndf_mug_place.pt -o $@
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
 	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
 	-o $@ --json results/ablations/curves.json
