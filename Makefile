@@ -325,7 +325,7 @@ results/ablations/%_both.json: runs/abl_%_grasp/model.pt runs/abl_%_place/model.
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
 	--grasp-model $< --place-model runs/abl_$*_place/model.pt -o $@
 # `<row>_grasp.json`: the grasp row alone, placed by the shipped place model (as a place row is grasped by the
-# shipped grasp model); ABL_GRASP_ONLY are the rows measured so
+# shipped grasp model); ABL_GRASP_ONLY are the rows measured so far
 ABL_GRASP_ONLY ?= dot
 results/ablations/%_grasp.json: runs/abl_%_grasp/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
