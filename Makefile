@@ -271,6 +271,7 @@ ABL_SET_noresid_s1 = $(ABL_SET_noresid) --set train.seed=1
 ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
 ABL_SET_frozen_s1 = $(ABL_SET_frozen) --set train.seed=1
 ABL_SET_emb16_s1 = $(ABL_SET_emb16) --set train.seed=1
+ABL_SET_nodisp_s1 = $(ABL_SET_nodisp) --set train.seed=1
 ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
 ABL_PRE_dot = $(call ABL_PRE,)
 ABL_PRE_noresid = $(call ABL_PRE,)

@@ -1,4 +1,4 @@
-"""How spread out a place model's SVD weights α are (Eq. 13's weights), on a dataset's validation samples.
+"""How spread out a model's weighted-SVD weights α are, on a dataset's validation samples.
 
     python scripts/weight_spread.py full=data/models/ndf_mug_place.pt nodisp=runs/abl_nodisp_place/model.pt \
         --data data/ndf/mug_place_val.h5 -o results/ablations/weight_spread.json
@@ -10,7 +10,9 @@ seeded poses, `train.val_samples` of them) and reports, for the action's and the
 
 The weights enter the loss only through the weighted SVD's T̂, that is through L_disp: L_cons compares the flow
 with a detached T̂ (as the authors' code does) and L_corr does not use T̂. So a model trained without L_disp
-keeps the weights it was initialised with. This script is how the ablation section checks that.
+keeps its weight heads as initialised; their weights still move with the features they read, a little under
+`l1_sigmoid` (the place models: near uniform), more under `softmax` at temperature 0.1 (the grasp models). This
+script is how the ablation section checks that.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import torch
 from taxpose_cli.checkpoint import build_model, load_checkpoint
 from taxpose_cli.dataset import Dataset
 from taxpose_cli.errors import TaxposeError, atomic_write
-from taxpose_cli.training import fixed_batches
+from taxpose_cli.training import validation_batches
 
 
 def spread(w: torch.Tensor) -> dict[str, float]:
@@ -38,7 +40,7 @@ def spread(w: torch.Tensor) -> dict[str, float]:
 def measure(model_path: Path, data: Path) -> dict:
     model, cfg = build_model(load_checkpoint(model_path), model_path)
     demos = list(Dataset(data))
-    batches = fixed_batches(demos, cfg, cfg.train.seed + 777, cfg.train.batch_size)  # training's val poses
+    batches = validation_batches(demos, cfg)
     w_a, w_b = [], []
     with torch.no_grad():
         for b in batches:

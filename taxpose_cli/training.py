@@ -114,6 +114,11 @@ def fixed_batches(demos, cfg: Config, seed: int, batch: int) -> list:
     return [sampler.batch(min(batch, n - i)) for i in range(0, n, batch)]
 
 
+def validation_batches(demos, cfg: Config) -> list:
+    """The fixed, seeded validation samples `taxpose train --val` scores (another seed than training's draws)."""
+    return fixed_batches(demos, cfg, cfg.train.seed + 777, cfg.train.batch_size)
+
+
 def train(
     demos: Sequence,
     cfg: Config,
@@ -238,7 +243,7 @@ def train(
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    val = fixed_batches(val_demos or demos, cfg, cfg.train.seed + 777, cfg.train.batch_size) if dist.main else []
+    val = validation_batches(val_demos or demos, cfg) if dist.main else []
     stop = StopState(select, until)
     if stopping and state is not None and state.get("stop"):
         stop = StopState.from_state(state["stop"])

@@ -77,10 +77,10 @@ def identity_step(demos, cfg) -> dict:
     training run with ``cfg`` draws from ``demos`` (the same fixed samples its validations score)."""
     import torch
 
-    from taxpose_cli.training import fixed_batches, pose_errors
+    from taxpose_cli.training import pose_errors, validation_batches
 
     rot, trans = [], []
-    for b in fixed_batches(demos, cfg, cfg.train.seed + 777, cfg.train.batch_size):
+    for b in validation_batches(demos, cfg):
         identity = torch.eye(4, dtype=torch.float64).expand(len(b.T_gt), 4, 4)
         r, t = pose_errors(identity, b.T_gt.double(), b.T_alpha)
         rot.append(r)
