@@ -37,9 +37,8 @@ def spread(w: torch.Tensor) -> dict[str, float]:
     return {"effective_fraction": float(effective.mean()), "top10_mass": float(top.mean())}
 
 
-def measure(model_path: Path, data: Path) -> dict:
+def measure(model_path: Path, demos: list) -> dict:
     model, cfg = build_model(load_checkpoint(model_path), model_path)
-    demos = list(Dataset(data))
     batches = validation_batches(demos, cfg)
     w_a, w_b = [], []
     with torch.no_grad():
@@ -59,13 +58,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("-o", "--output", required=True, type=Path)
     args = ap.parse_args(argv)
     torch.manual_seed(0)
+    try:
+        demos = list(Dataset(args.data))
+    except TaxposeError as err:
+        raise SystemExit(f"error: {err}") from None
     out = {"data": str(args.data), "models": {}}
     for item in args.models:
         label, sep, path = item.partition("=")
         if not sep or not label or not path:
             raise SystemExit(f"error: {item}: expected LABEL=MODEL")
         try:
-            out["models"][label] = measure(Path(path), args.data)
+            out["models"][label] = measure(Path(path), demos)
         except TaxposeError as err:
             raise SystemExit(f"error: {err}") from None
         m = out["models"][label]
