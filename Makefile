@@ -272,6 +272,9 @@ ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
 ABL_SET_frozen_s1 = $(ABL_SET_frozen) --set train.seed=1
 ABL_SET_emb16_s1 = $(ABL_SET_emb16) --set train.seed=1
 ABL_SET_nodisp_s1 = $(ABL_SET_nodisp) --set train.seed=1
+# `full`: the shipped recipe itself (no setting changed), so `make results/ablations/full_grasp.json` trains the
+# full grasp model again on the day's machine, the same-precision baseline of the grasp rows
+ABL_SET_full =
 ABL_PRE = --pretrained-action data/emb/mug$(1).pt --pretrained-anchor data/emb/rack$(1).pt
 ABL_PRE_dot = $(call ABL_PRE,)
 ABL_PRE_noresid = $(call ABL_PRE,)
@@ -331,6 +334,14 @@ ABL_GRASP_ONLY ?= dot
 results/ablations/%_grasp.json: runs/abl_%_grasp/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
 	--grasp-model $< --place-model data/models/ndf_mug_place.pt -o $@
+# time to the grasp bar of a grasp row (issue 20's check, on validation only: the checkpoints whose validation error
+# meets 45°, in step order, until one grasps >= 0.95 of 50 upright val trials, placed by the shipped place model);
+# a bar never met is a result too (exit 1, the report written)
+TTB_GRASP = --until 'val_rot_err_deg<=45' --success-key grasp --min 0.95 --eval-cmd 'taxpose eval ndf --object mug \
+	--pose upright --split val --trials 50 --seed 0 --workers 1 --no-executed --grasp-model {ckpt} \
+	--place-model data/models/ndf_mug_place.pt -o {out}'
+results/time_to_model/grasp_%_bar.json: runs/abl_%_grasp/model.pt
+	$(PYTHON) -m taxpose_cli.time_to_bar runs/abl_$*_grasp $(TTB_GRASP) --json $@ || test $$? = 1
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
 	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
 	-o $@ --json results/ablations/curves.json
