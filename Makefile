@@ -272,6 +272,9 @@ ABL_SET_mlp_s1 = $(ABL_SET_mlp) --set train.seed=1
 ABL_SET_frozen_s1 = $(ABL_SET_frozen) --set train.seed=1
 ABL_SET_emb16_s1 = $(ABL_SET_emb16) --set train.seed=1
 ABL_SET_nodisp_s1 = $(ABL_SET_nodisp) --set train.seed=1
+# issue 20: the no-L_disp grasp again, to be timed alone on both cores (`OMP_NUM_THREADS=2 make
+# results/time_to_model/grasp_nodisp_alone_bar.json TTB_WORKERS=2`, no other job beside it)
+ABL_SET_nodisp_alone = $(ABL_SET_nodisp)
 # `full`: the shipped recipe itself (no setting changed), so `make results/ablations/full_grasp.json` trains the
 # full grasp model again on the day's machine, the same-precision baseline of the grasp rows
 ABL_SET_full =
@@ -337,8 +340,9 @@ results/ablations/%_grasp.json: runs/abl_%_grasp/model.pt
 # time to the grasp bar of a grasp row (issue 20's check, on validation only: the checkpoints whose validation error
 # meets 45°, in step order, until one grasps >= 0.95 of 50 upright val trials, placed by the shipped place model);
 # a bar never met is a result too (exit 1, the report written)
+TTB_WORKERS ?= 1
 TTB_GRASP = --until 'val_rot_err_deg<=45' --success-key grasp --min 0.95 --eval-cmd 'taxpose eval ndf --object mug \
-	--pose upright --split val --trials 50 --seed 0 --workers 1 --no-executed --grasp-model {ckpt} \
+	--pose upright --split val --trials 50 --seed 0 --workers $(TTB_WORKERS) --no-executed --grasp-model {ckpt} \
 	--place-model data/models/ndf_mug_place.pt -o {out}'
 results/time_to_model/grasp_%_bar.json: runs/abl_%_grasp/model.pt
 	$(PYTHON) -m taxpose_cli.time_to_bar runs/abl_$*_grasp $(TTB_GRASP) --json $@ || test $$? = 1
