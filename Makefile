@@ -298,7 +298,8 @@ ABL_PRE_scaled = $(call ABL_PRE,)
 ABL_CURVES = "full=runs/mug_place" $(foreach a,$(ABLATIONS),"$(a)=runs/abl_$(a)_place")
 reproduce-ablations: $(foreach a,$(ABLATIONS),results/ablations/$(a).json) \
 	$(foreach a,$(ABL_GRASP_ROWS),results/ablations/$(a)_both.json) \
-	$(foreach a,$(ABL_GRASP_ONLY),results/ablations/$(a)_grasp.json) results/ablations/curves.png
+	$(foreach a,$(ABL_GRASP_ONLY),results/ablations/$(a)_grasp.json) results/ablations/curves.png \
+	results/ablations/curves_grasp.png
 data/emb/%_16.pt:
 	taxpose pretrain --category $* -o $@ $(PRE_SET) --set train.emb_dims=16 \
 	--set train.steps=$(if $(filter mug,$*),1000,500)
@@ -346,6 +347,18 @@ TTB_GRASP = --until 'val_rot_err_deg<=45' --success-key grasp --min 0.95 --eval-
 	--place-model data/models/ndf_mug_place.pt -o {out}'
 results/time_to_model/grasp_%_bar.json: runs/abl_%_grasp/model.pt
 	$(PYTHON) -m taxpose_cli.time_to_bar runs/abl_$*_grasp $(TTB_GRASP) --json $@ || test $$? = 1
+# the grasp rows' validation curves against steps (their runs ran on different machines, precisions and loads, so
+# not against minutes), from the metrics each row's run leaves, copied beside its results; the shipped grasp
+# model's curve is issue 20's run (results/time_to_model/grasp_new_metrics.jsonl)
+ABL_GRASP_CURVES ?= full dot noresid uniform frozen mlp emb16 nodisp nodisp_s1
+results/ablations/%_grasp_metrics.jsonl results/ablations/%_grasp_config.toml: runs/abl_%_grasp/model.pt
+	cp runs/abl_$*_grasp/metrics.jsonl results/ablations/$*_grasp_metrics.jsonl
+	cp runs/abl_$*_grasp/config.toml results/ablations/$*_grasp_config.toml
+results/ablations/curves_grasp.png: $(foreach a,$(ABL_GRASP_CURVES),results/ablations/$(a)_grasp_metrics.jsonl)
+	$(PYTHON) -m taxpose_cli.curves "shipped (bf16)=results/time_to_model/grasp_new_metrics.jsonl" \
+	$(foreach a,$(ABL_GRASP_CURVES),"$(a)=results/ablations/$(a)_grasp_metrics.jsonl") \
+	--title "ndf.mug_grasp ablations: validation on unseen mugs (tilted up to 150 deg)" \
+	-o $@ --json results/ablations/curves_grasp.json
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
 	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
 	-o $@ --json results/ablations/curves.json
