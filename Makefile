@@ -334,7 +334,7 @@ results/ablations/%_both.json: runs/abl_%_grasp/model.pt runs/abl_%_place/model.
 	--grasp-model $< --place-model runs/abl_$*_place/model.pt -o $@
 # `<row>_grasp.json`: the grasp row alone, placed by the shipped place model (as a place row is grasped by the
 # shipped grasp model); ABL_GRASP_ONLY are the rows measured so far
-ABL_GRASP_ONLY ?= dot
+ABL_GRASP_ONLY ?= dot noresid nodisp_s1 uniform full
 results/ablations/%_grasp.json: runs/abl_%_grasp/model.pt
 	taxpose eval ndf --object mug --pose upright --trials 100 --seed 0 --workers 2 --no-executed \
 	--grasp-model $< --place-model data/models/ndf_mug_place.pt -o $@
@@ -351,12 +351,13 @@ results/time_to_model/grasp_%_bar.json: runs/abl_%_grasp/model.pt
 # not against minutes), from the metrics each row's run leaves, copied beside its results; the shipped grasp
 # model's curve is issue 20's run (results/time_to_model/grasp_new_metrics.jsonl)
 ABL_GRASP_CURVES ?= full dot noresid uniform frozen mlp emb16 nodisp nodisp_s1
+ABL_GRASP_LABEL_full = full (fp32, retrained)
 results/ablations/%_grasp_metrics.jsonl results/ablations/%_grasp_config.toml: runs/abl_%_grasp/model.pt
 	cp runs/abl_$*_grasp/metrics.jsonl results/ablations/$*_grasp_metrics.jsonl
 	cp runs/abl_$*_grasp/config.toml results/ablations/$*_grasp_config.toml
 results/ablations/curves_grasp.png: $(foreach a,$(ABL_GRASP_CURVES),results/ablations/$(a)_grasp_metrics.jsonl)
 	$(PYTHON) -m taxpose_cli.curves "shipped (bf16)=results/time_to_model/grasp_new_metrics.jsonl" \
-	$(foreach a,$(ABL_GRASP_CURVES),"$(a)=results/ablations/$(a)_grasp_metrics.jsonl") \
+	$(foreach a,$(ABL_GRASP_CURVES),"$(or $(ABL_GRASP_LABEL_$(a)),$(a))=results/ablations/$(a)_grasp_metrics.jsonl") \
 	--title "ndf.mug_grasp ablations: validation on unseen mugs (tilted up to 150 deg)" \
 	-o $@ --json results/ablations/curves_grasp.json
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
