@@ -360,6 +360,12 @@ results/ablations/curves_grasp.png: $(foreach a,$(ABL_GRASP_CURVES),results/abla
 	$(foreach a,$(ABL_GRASP_CURVES),"$(or $(ABL_GRASP_LABEL_$(a)),$(a))=results/ablations/$(a)_grasp_metrics.jsonl") \
 	--title "ndf.mug_grasp ablations: validation on unseen mugs (tilted up to 150 deg)" \
 	-o $@ --json results/ablations/curves_grasp.json
+# the checkpoint that first met a grasp row's bar, scored once on the 100 upright test trials (the final figure of
+# the model the bar chose; nothing is chosen on it)
+results/time_to_model/grasp_%_bar_test.json: results/time_to_model/grasp_%_bar.json
+	ckpt=$$($(PYTHON) -c "import json,sys; d=json.load(open(sys.argv[1])); print(d['checkpoint']) if d['met'] \
+	else sys.exit(sys.argv[1] + ': bar not met')" $<) && taxpose eval ndf --object mug --pose upright --trials 100 \
+	--seed 0 --workers 2 --no-executed --grasp-model $$ckpt --place-model data/models/ndf_mug_place.pt -o $@
 results/ablations/curves.png: $(foreach a,$(ABLATIONS),runs/abl_$(a)_place/model.pt)
 	$(PYTHON) -m taxpose_cli.curves $(ABL_CURVES) --x time --title "ndf.mug_place ablations: validation on unseen mugs" \
 	-o $@ --json results/ablations/curves.json
