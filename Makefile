@@ -275,6 +275,7 @@ ABL_SET_nodisp_s1 = $(ABL_SET_nodisp) --set train.seed=1
 # issue 20: the no-L_disp grasp again, to be timed alone on both cores (`OMP_NUM_THREADS=2 make
 # results/time_to_model/grasp_nodisp_alone_bar.json TTB_WORKERS=2`, no other job beside it)
 ABL_SET_nodisp_alone = $(ABL_SET_nodisp)
+ABL_SET_nodisp_s1_alone = $(ABL_SET_nodisp_s1)
 # `full`: the shipped recipe itself (no setting changed), so `make results/ablations/full_grasp.json` trains the
 # full grasp model again on the day's machine, the same-precision baseline of the grasp rows
 ABL_SET_full =
